@@ -37,7 +37,7 @@ import json
 import os
 import pathlib
 import re
-import tempfile
+import secrets
 import warnings
 from collections.abc import Callable, Sequence
 from typing import Protocol, runtime_checkable
@@ -470,7 +470,8 @@ def load_encoder(name: str = "minilm", path: str | os.PathLike | None = None, **
 def _atomic_write(path: pathlib.Path, write: Callable) -> None:
     """Calls write(file) on a temporary file next to ``path``, then renames it over ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # mode as umask allows
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
