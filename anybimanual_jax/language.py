@@ -369,8 +369,9 @@ class MiniLMEncoder:
     Args:
       model_dir: directory with model.safetensors, tokenizer.json, config.json.
       max_len: token slots per text (77 = CLIP's context, as the paper's models expect).
-      batch_size: texts per jitted call; smaller final batches are padded to a power of two, so at most
-        log2(batch_size) + 1 shapes ever compile.
+      batch_size: texts per jitted call. A smaller final batch is padded to a power of two rows, and each
+        batch runs only the first 8/16/32/64/max_len positions its longest text needs, so few shapes
+        compile (outputs are the same as with all max_len positions: padding is masked).
       on_overflow: "warn" (truncate to max_len and warn) or "error" (raise TextTooLongError).
     """
 
@@ -425,14 +426,22 @@ class MiniLMEncoder:
         n = len(ids)
         tokens = np.zeros((n, self.max_len, self.width), np.float32)
         pooled = np.zeros((n, self.width), np.float32)
+        lengths = mask.sum(axis=1)
         for start in range(0, n, self.batch_size):
             stop = min(start + self.batch_size, n)
-            rows = min(self.batch_size, 1 << (stop - start - 1).bit_length())  # pad to a power of two
-            pad = lambda a: np.pad(a[start:stop], [(0, rows - (stop - start))] + [(0, 0)] * (a.ndim - 1))
+            rows = min(self.batch_size, _pow2_at_least(stop - start))
+            # Run only as many positions as the longest text needs (a power of two >= 8, at most max_len):
+            # valid outputs do not depend on the amount of masked right-padding.
+            seq = min(self.max_len, max(8, _pow2_at_least(int(lengths[start:stop].max()))))
+            pad = lambda a: np.pad(a[start:stop, :seq], [(0, rows - (stop - start)), (0, 0)])
             tok, pool = self._forward(self.params, pad(ids), pad(types), pad(mask))
-            tokens[start:stop] = np.asarray(tok)[: stop - start]
+            tokens[start:stop, :seq] = np.asarray(tok)[: stop - start]
             pooled[start:stop] = np.asarray(pool)[: stop - start]
         return tokens, mask, pooled
+
+
+def _pow2_at_least(x: int) -> int:
+    return 1 << max(x - 1, 0).bit_length()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -155,6 +155,10 @@ def test_long_text_is_truncated_with_a_warning(encoder):
         ids_long, _, _ = encoder.tokenize([long])
     np.testing.assert_array_equal(ids_long, ids)  # first 75 wordpieces + [SEP]
     assert np.isfinite(pooled).all()
+    # The short text ran over 77 positions here, over 8 alone: same outputs.
+    tokens_alone, _, pooled_alone = encoder.encode(["lift the ball"])
+    np.testing.assert_allclose(tokens[1], tokens_alone[0], atol=1e-5)
+    np.testing.assert_allclose(pooled[1], pooled_alone[0], atol=1e-6)
 
 
 def test_long_text_raises_when_asked(encoder, monkeypatch):
