@@ -99,6 +99,11 @@ class CameraConfig:
       raise ValueError(f"background must be an rgb triple (0..255), got {self.background!r}")
 
 
+def _matvec(mat: jax.Array, vec: jax.Array) -> jax.Array:
+  """mat [..., 3, 3] @ vec [..., 3] elementwise: full float32 (GPU matmuls may round to TF32) and fusible."""
+  return jnp.sum(mat * vec[..., None, :], axis=-1)
+
+
 # --------------------------------------------------------------------------------------------------
 # Pixel rays
 # --------------------------------------------------------------------------------------------------
@@ -300,7 +305,7 @@ class Renderer:
     cam_mat = d.cam_xmat[self.cam_ids]  # [C, 3, 3]
     fovy = m.cam_fovy[self.cam_ids]
     dirs_cam = jax.vmap(lambda f: pixel_directions(h, w, f))(fovy)  # [C, H, W, 3], z = -1
-    dirs = jnp.einsum("cij,chwj->chwi", cam_mat, dirs_cam).reshape(c, h * w, 3)
+    dirs = _matvec(cam_mat[:, None, None], dirs_cam).reshape(c, h * w, 3)
 
     if cfg.backend == "mjx":
       cast = lambda o, v: jax.vmap(
@@ -317,15 +322,15 @@ class Renderer:
 
     # Normal at the hit, in the hit geom's frame, then world; facing the camera.
     gpos, gmat = d.geom_xpos[gidc], d.geom_xmat[gidc]  # [C, HW, 3], [C, HW, 3, 3]
-    p_local = jnp.einsum("crji,crj->cri", gmat, points - gpos)
+    p_local = _matvec(jnp.swapaxes(gmat, -1, -2), points - gpos)
     gtype = jnp.asarray(self.all_geom_types)[gidc]
     n_local = _local_normal(gtype, m.geom_size[gidc], p_local)
-    normal = jnp.einsum("crij,crj->cri", gmat, n_local)
+    normal = _matvec(gmat, n_local)
     normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
 
     light = np.asarray(cfg.light_dir, np.float32)
     light = light / np.linalg.norm(light)
-    shade = cfg.ambient + cfg.diffuse * jnp.maximum(normal @ light, 0.0)
+    shade = cfg.ambient + cfg.diffuse * jnp.maximum(jnp.sum(normal * light, -1), 0.0)
     rgba = self._geom_rgba(m)[gidc]
     rgb = jnp.clip(rgba[..., :3] * shade[..., None], 0.0, 1.0) * 255.0
     rgb = jnp.where(valid[..., None], rgb, jnp.asarray(cfg.background, jnp.float32))
@@ -357,7 +362,7 @@ class Renderer:
     visible = self._geom_rgba(m)[ids, 3] != 0  # [G], dynamic
     mat = d.geom_xmat[ids]  # [G, 3, 3]; local = mat^T world
     rel = origin - d.geom_xpos[ids]
-    o_local = jnp.einsum("gji,gj->gi", mat, rel)  # [G, 3]
+    o_local = _matvec(jnp.swapaxes(mat, -1, -2), rel)  # [G, 3]
     size = m.geom_size[ids]
     dw = [dirs[:, j:j + 1] for j in range(3)]  # [R, 1] each
     ts = []
