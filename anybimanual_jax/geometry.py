@@ -275,14 +275,21 @@ def matrix_to_quaternion(mat) -> jax.Array:
   return normalize_quaternion(q)
 
 
+def _matvec(mat: jax.Array, vec: jax.Array) -> jax.Array:
+  """mat [..., 3, 3] @ vec [..., 3] as an elementwise sum (full float32 on GPUs, where matmuls may use
+  TF32)."""
+  return jnp.sum(mat * vec[..., None, :], axis=-1)
+
+
 def rotate_points(q, points) -> jax.Array:
   """Rotates points [..., 3] by wxyz quaternions [..., 4] (broadcasting)."""
-  return jnp.einsum("...ij,...j->...i", quaternion_to_matrix(q), jnp.asarray(points, jnp.float32))
+  return _matvec(quaternion_to_matrix(q), jnp.asarray(points, jnp.float32))
 
 
 def transform_points(points, rotation, translation) -> jax.Array:
   """points [..., 3] -> rotation @ p + translation, with rotation [3, 3] and translation [3]."""
-  return jnp.asarray(points, jnp.float32) @ jnp.asarray(rotation).T + jnp.asarray(translation)
+  return _matvec(jnp.asarray(rotation, jnp.float32), jnp.asarray(points, jnp.float32)) + jnp.asarray(
+      translation, jnp.float32)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -374,7 +381,7 @@ def depth_to_points(depth, fovy_deg, cam_pos, cam_mat) -> jax.Array:
   depth = jnp.asarray(depth, jnp.float32)
   h, w = depth.shape[-2:]
   dirs = camera_ray_directions(h, w, fovy_deg) * depth[..., None]
-  return dirs @ jnp.asarray(cam_mat, jnp.float32).T + jnp.asarray(cam_pos, jnp.float32)
+  return _matvec(jnp.asarray(cam_mat, jnp.float32), dirs) + jnp.asarray(cam_pos, jnp.float32)
 
 
 def camera_intrinsics(height: int, width: int, fovy_deg) -> np.ndarray:
