@@ -268,6 +268,16 @@ def test_paper_parameter_counts():
     assert abs(n_peract / 33.2e6 - 1) < 0.05   # PerAct paper: 33.2M
 
 
+def test_reference_layout_parameter_counts_are_exact():
+    """With the official layout (conv k5 / trilinear / conv k5 upsampling, CLIP lang_dim 512) the
+    counts are the official code's, worked out by hand per module: 66,180,794 and 33,240,669."""
+    cfg = config_lib.PerActConfig.paper(upsample="trilinear", lang_dim=512)
+    spec1 = config_lib.observation_spec(cfg, 1, num_arms=1)
+    spec2 = config_lib.observation_spec(cfg, 1, num_arms=2)
+    assert peract.param_count(peract.abstract_params(peract2.PerAct2(cfg), spec2)) == 66_180_794
+    assert peract.param_count(peract.abstract_params(peract.PerAct(cfg), spec1)) == 33_240_669
+
+
 # ---- configs ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("changes, field", [
     (dict(voxel_size=18), "voxel_size"),
