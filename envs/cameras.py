@@ -170,17 +170,30 @@ def _dist_round_side(s, o, d):
 
 
 def _dist_capsule(s, o, d):
+  """First hit of a ray from outside the capsule (two quadratics instead of three).
+
+  The near root of the infinite cylinder either lies on the body (|z| <= h) or tells which cap sphere
+  the ray can enter first (the capsule lies inside the infinite cylinder). A ray starting inside the
+  capsule is not handled (cameras sit outside geoms).
+  """
   r, h = s[0], s[1]
-  t = _dist_round_side(s, o, d)
-  dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-  oxy = o[0] * o[0] + o[1] * o[1]
-  dxy = d[0] * o[0] + d[1] * o[1]
-  for sign in (1.0, -1.0):  # cap spheres at z = +-h, outer halves only
-    oz = o[2] - sign * h
-    c0, c1 = _roots(dd, dxy + d[2] * oz, oxy + oz * oz - r * r)
-    for tc in (c0, c1):
-      t = jnp.minimum(t, jnp.where(sign * (o[2] + tc * d[2]) >= h, tc, jnp.inf))
-  return t
+  a = d[0] * d[0] + d[1] * d[1]
+  b = d[0] * o[0] + d[1] * o[1]
+  c = o[0] * o[0] + o[1] * o[1] - r * r
+  det = b * b - a * c
+  t0 = (-b - jnp.sqrt(jnp.maximum(det, 0.0))) / jnp.where(a < 1e-12, 1e-12, a)
+  # Rays parallel to the axis (a ~ 0) never touch the side: pick the cap on the origin's side.
+  z0 = jnp.where(a < 1e-12, o[2], o[2] + t0 * d[2])
+  body = (a >= 1e-12) & (jnp.abs(z0) <= h) & (t0 >= 0)
+  oz = o[2] - jnp.where(z0 > 0, h, -h)
+  dd = a + d[2] * d[2]
+  bc = b + d[2] * oz
+  cc = o[0] * o[0] + o[1] * o[1] + oz * oz - r * r
+  detc = bc * bc - dd * cc
+  tc = (-bc - jnp.sqrt(jnp.maximum(detc, 0.0))) / dd
+  cap = (detc >= 0) & (tc >= 0)
+  hit = (det >= 0) | (a < 1e-12)
+  return jnp.where(hit & body, t0, jnp.where(hit & cap, tc, jnp.inf))
 
 
 def _dist_cylinder(s, o, d):
@@ -310,7 +323,9 @@ class Renderer:
     if cfg.backend == "mjx":
       cast = lambda o, v: jax.vmap(
           lambda vv: mjx.ray(m, d, o, vv, geomgroup=cfg.geomgroup))(v)
-      t, gid = jax.vmap(cast)(cam_pos, dirs)  # [C, HW]
+      # mjx.ray maps rays to geom frames with matmuls, which GPUs may round to TF32 (mm errors).
+      with jax.default_matmul_precision("float32"):
+        t, gid = jax.vmap(cast)(cam_pos, dirs)  # [C, HW]
       t = jnp.where(gid >= 0, t, jnp.inf)
     else:
       t, gid = jax.vmap(lambda o, v: self._cast_fast(m, d, o, v))(cam_pos, dirs)
