@@ -158,17 +158,6 @@ def grasp_candidate(d: mjx.Data, tcp_pos: jax.Array, table: GraspGeoms, num_slot
   return jnp.where(dist[best] <= margin, jnp.asarray(table.slot)[best], -1).astype(jnp.int32)
 
 
-def _quat_conj(q):
-  return q * jnp.array([1.0, -1.0, -1.0, -1.0])
-
-
-def _quat_mul(a, b):
-  w1, x1, y1, z1 = a
-  w2, x2, y2, z2 = b
-  return jnp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                    w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
-
-
 def weld_pose(d: mjx.Data, hand_body, obj_body) -> jax.Array:
   """The first 10 eq_data entries of a weld holding `obj_body` at its current pose in the hand frame.
 
@@ -176,7 +165,7 @@ def weld_pose(d: mjx.Data, hand_body, obj_body) -> jax.Array:
   body1 = hand, body2 = object; anchor on the object = its origin, expressed in the hand frame on body1.
   """
   rel_pos = d.xmat[hand_body].T @ (d.xpos[obj_body] - d.xpos[hand_body])
-  rel_quat = _quat_mul(_quat_conj(d.xquat[hand_body]), d.xquat[obj_body])
+  rel_quat = robot.quat_mul(robot.quat_conj(d.xquat[hand_body]), d.xquat[obj_body])
   return jnp.concatenate([jnp.zeros(3), rel_pos, rel_quat])
 
 

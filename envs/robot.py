@@ -111,7 +111,7 @@ _JOINT_RGBA = "0.25 0.25 0.27 1"
 
 
 def arm_xml(arm: str, base_pos, base_quat, wrist_camera: str | None = None,
-            kp: float = 600.0, kv: float = 60.0) -> tuple[str, str]:
+            kp: float = 1000.0, kv: float = 40.0) -> tuple[str, str]:
   """MJCF of one arm: returns (worldbody fragment, actuator fragment).
 
   Joints are named `{prefix}joint1..7`, fingers `{prefix}finger_l` / `{prefix}finger_r`; the hand body
@@ -213,6 +213,17 @@ def mat_to_quat(r: jax.Array) -> jax.Array:
   qz = jnp.copysign(qz, r[1, 0] - r[0, 1])
   q = jnp.array([qw, qx, qy, qz])
   return q / jnp.linalg.norm(q)
+
+
+def quat_conj(q: jax.Array) -> jax.Array:
+  return q * jnp.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+  w1, x1, y1, z1 = a
+  w2, x2, y2, z2 = b
+  return jnp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                    w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 def normalize_quat(q: jax.Array) -> jax.Array:

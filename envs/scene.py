@@ -20,8 +20,6 @@ import numpy as np
 
 from envs import robot
 
-CAMERA_NAMES = ("front", "overhead", "over_shoulder_left", "over_shoulder_right", "wrist_left",
-                "wrist_right")
 TABLE_HEIGHT = 0.75
 
 
@@ -42,6 +40,8 @@ class SceneConfig:
   arm_base_y: float = 0.52          # |y| of each arm's base
   table_size: tuple[float, float] = (0.45, 0.62)   # half extents in x, y (centred at x = 0.2)
   camera_fovy: float = 45.0
+  arm_kp: float = 1000.0            # joint position servo stiffness (N m / rad)
+  arm_kv: float = 40.0              # and damping (N m s / rad)
 
   def validate(self) -> None:
     if self.timestep <= 0:
@@ -88,7 +88,8 @@ def scene_xml(task: TaskAssets, config: SceneConfig = SceneConfig()) -> str:
   arms_body, arms_act = [], []
   for arm in robot.ARMS:
     pos, quat = arm_base_pose(arm, config)
-    body, act = robot.arm_xml(arm, pos, quat, wrist_camera=f"wrist_{arm}")
+    body, act = robot.arm_xml(arm, pos, quat, wrist_camera=f"wrist_{arm}", kp=config.arm_kp,
+                              kv=config.arm_kv)
     arms_body.append(body)
     arms_act.append(act)
   welds = "\n".join(
@@ -146,8 +147,6 @@ class SceneIndex:
   graspable_body: np.ndarray    # [G]
   graspable_names: tuple[str, ...]
   weld_eq: np.ndarray           # [2, G] equality id of (arm, graspable body)
-  geom_body: np.ndarray         # [ngeom] body of every geom
-  camera_ids: np.ndarray        # [6] in CAMERA_NAMES order
 
 
 def _id(m: mujoco.MjModel, objtype, name: str) -> int:
@@ -158,9 +157,8 @@ def _id(m: mujoco.MjModel, objtype, name: str) -> int:
 
 
 def index_scene(m: mujoco.MjModel, task: TaskAssets, config: SceneConfig) -> SceneIndex:
-  J, B, S, A, E, C = (mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE,
-                      mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_EQUALITY,
-                      mujoco.mjtObj.mjOBJ_CAMERA)
+  J, B, S, A, E = (mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE,
+                   mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_EQUALITY)
   joints = [[_id(m, J, f"{a}_joint{j}") for j in range(1, 8)] for a in robot.ARMS]
   fingers = [[_id(m, J, f"{a}_finger_{s}") for s in "lr"] for a in robot.ARMS]
   bases = [arm_base_pose(a, config) for a in robot.ARMS]
@@ -184,8 +182,6 @@ def index_scene(m: mujoco.MjModel, task: TaskAssets, config: SceneConfig) -> Sce
       graspable_body=np.array(graspable, dtype=np.int32).reshape(-1),
       graspable_names=tuple(task.graspable),
       weld_eq=np.array(welds, dtype=np.int32).reshape(2, len(graspable)),
-      geom_body=np.array(m.geom_bodyid),
-      camera_ids=np.array([_id(m, C, n) for n in CAMERA_NAMES]),
   )
 
 

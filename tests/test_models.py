@@ -336,3 +336,17 @@ def test_adam_steps_reduce_loss(cfg, obs2, peract2_model):
         assert np.isfinite(float(loss)), f"loss not finite at step {i}"
         history.append(float(loss))
     assert history[-1] < history[0] - 0.5, history
+
+
+def test_packed_keys_equal_masked_attention():
+    """The cuDNN path (valid keys packed first + key lengths) equals masked attention."""
+    from anybimanual_jax.models import perceiver
+    k = jax.random.split(jax.random.PRNGKey(0), 4)
+    q, key, val = (jax.random.normal(k[i], (2, s, 2, 8)) for i, s in ((0, 5), (1, 7), (2, 7)))
+    mask = jnp.array([[1, 0, 1, 1, 0, 1, 1], [0, 0, 1, 1, 1, 1, 1]], bool)
+    ref = perceiver.attend(q, key, val, mask, implementation="xla")
+    packed = perceiver.attend(q, key, val, mask, implementation="xla", pack_keys=True)
+    np.testing.assert_allclose(packed, ref, rtol=1e-5, atol=1e-5)
+    dense = jnp.einsum("btnh,bsnh->bnts", q, key) / np.sqrt(8)
+    probs = jax.nn.softmax(jnp.where(mask[:, None, None], dense, -1e30), axis=-1)
+    np.testing.assert_allclose(ref, jnp.einsum("bnts,bsnh->btnh", probs, val), rtol=1e-5, atol=1e-5)

@@ -1,0 +1,167 @@
+"""The environment: State, reset/step (pure, unbatched; vmap for batches) and `load`.
+
+    env = envs.load("empty")                          # or envs.load("push_box", camera={"height": 64})
+    state = jax.jit(env.reset)(jax.random.key(0))     # one env; jax.vmap(env.reset)(keys) for a batch
+    state = jax.jit(env.step)(state, action)          # action [2, 9]: see envs/controller.py
+
+`State.obs` holds, for the six cameras in `cameras.CAMERA_NAMES` order: rgb [6,H,W,3] (0..255 floats),
+depth [6,H,W] (metres, z-depth, 0 = no hit), points [6,H,W,3] (world frame), valid [6,H,W] (ray hit
+something), segmentation [6,H,W] (geom id, -1 = none); and proprio [2,4] per arm (right, left):
+[gripper_open, finger joint 1, finger joint 2 (0..0.04 m), t] with t = (1 - k/(L-1)) * 2 - 1 after k of
+the episode's L keyframes.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from flax import struct
+from mujoco import mjx
+
+from envs import cameras
+from envs import controller as controller_lib
+from envs import robot
+from envs import scene as scene_lib
+from envs.tasks import base as task_base
+
+
+@struct.dataclass
+class State:
+  data: mjx.Data
+  obs: dict[str, jax.Array]
+  reward: jax.Array
+  done: jax.Array
+  metrics: dict[str, jax.Array]
+  info: dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+  scene: scene_lib.SceneConfig = scene_lib.SceneConfig()
+  controller: controller_lib.ControllerConfig = controller_lib.ControllerConfig()
+  camera: cameras.CameraConfig = cameras.CameraConfig()
+  render: bool = True                 # False: obs has proprio only (physics benchmarks, fast rollouts)
+  episode_length: int | None = None   # keyframe budget; None = the task's default (25)
+  task: dict[str, Any] = dataclasses.field(default_factory=dict)   # the task's own config overrides
+
+
+def _replace(obj, overrides: dict[str, Any], where: str):
+  """dataclasses.replace with nested dicts and an error that lists the allowed fields."""
+  fields = {f.name: f for f in dataclasses.fields(obj)}
+  changes = {}
+  for key, value in overrides.items():
+    if key not in fields:
+      raise ValueError(f"{where}: unknown field {key!r}; allowed: {sorted(fields)}")
+    current = getattr(obj, key)
+    if isinstance(value, dict) and dataclasses.is_dataclass(current):
+      value = _replace(current, value, f"{where}.{key}")
+    changes[key] = value
+  return dataclasses.replace(obj, **changes)
+
+
+class Env:
+  """One MJX environment of a task. Static after construction; `reset` and `step` are pure."""
+
+  def __init__(self, task: task_base.Task, config: EnvConfig = EnvConfig()):
+    config.controller.validate()
+    self.task, self.config = task, config
+    self.mj_model, self.index = scene_lib.build(task.assets(), config.scene)
+    self.mjx_model = mjx.put_model(self.mj_model)
+    task.bind(task_base.Bound(self.mj_model, self.index))
+    self.controller = controller_lib.Controller(
+        self.index, controller_lib.grasp_geoms(self.mj_model, self.index), config.controller)
+    self.renderer = cameras.make_renderer(self.mj_model, config.camera) if config.render else None
+    self.episode_length = config.episode_length or task.episode_length
+    if self.episode_length < 1:
+      raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+
+  @property
+  def name(self) -> str:
+    return self.task.name
+
+  @property
+  def num_variations(self) -> int:
+    return self.task.num_variations
+
+  def instruction(self, variation: int) -> str:
+    return self.task.instructions()[int(variation)]
+
+  # ---------------------------------------------------------------------------------------------
+  def reset(self, rng: jax.Array, variation: jax.Array | int | None = None) -> State:
+    """New episode. `variation` None samples one uniformly (from rng)."""
+    rng, rng_var, rng_task = jax.random.split(rng, 3)
+    if variation is None:
+      variation = jax.random.randint(rng_var, (), 0, self.num_variations)
+    variation = jnp.asarray(variation, jnp.int32)
+    m, idx = self.mjx_model, self.index
+    d = mjx.make_data(m)
+    qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+    qpos = qpos.at[idx.arm_qpos_adr].set(jnp.asarray(robot.HOME_Q, jnp.float32)[None])
+    qpos = qpos.at[idx.finger_qpos_adr].set(robot.FINGER_MAX)
+    qpos, task_state = self.task.initialize(rng_task, qpos, variation)
+    ctrl = d.ctrl.at[idx.arm_ctrl].set(jnp.asarray(robot.HOME_Q, jnp.float32)[None])
+    ctrl = ctrl.at[idx.finger_ctrl].set(robot.FINGER_MAX)
+    d = mjx.forward(m, d.replace(qpos=qpos, ctrl=ctrl))
+    info = {
+        "rng": rng,
+        "step": jnp.zeros((), jnp.int32),
+        "variation": variation,
+        "eq_data": m.eq_data,
+        "held": -jnp.ones(2, jnp.int32),
+        "gripper_open": jnp.ones(2, jnp.float32),
+        "task": task_state,
+    }
+    metrics = {"success": jnp.zeros((), bool), "ik_pos_err": jnp.zeros(2), "ik_rot_err": jnp.zeros(2)}
+    return State(data=d, obs=self._observe(d, info), reward=jnp.zeros(()), done=jnp.zeros((), bool),
+                 metrics=metrics, info=info)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    """Execute one keyframe action [2, 9] for both arms (move arms, then grippers)."""
+    action = controller_lib.check_action(action)
+    action = jnp.nan_to_num(action.astype(jnp.float32))
+    d, eq_data, held, pos_err, rot_err = self.controller.execute(
+        self.mjx_model, state.data, state.info["eq_data"], state.info["held"], action)
+    info = {**state.info, "step": state.info["step"] + 1, "eq_data": eq_data, "held": held,
+            "gripper_open": (action[:, 7] > 0.5).astype(jnp.float32)}
+    success = self.task.success(d, info)
+    done = success | (info["step"] >= self.episode_length)
+    metrics = {"success": success, "ik_pos_err": pos_err, "ik_rot_err": rot_err}
+    return State(data=d, obs=self._observe(d, info), reward=success.astype(jnp.float32), done=done,
+                 metrics=metrics, info=info)
+
+  def expert_action(self, state: State) -> jax.Array:
+    return self.task.expert_action(state.data, state.info, state.info["step"])
+
+  # ---------------------------------------------------------------------------------------------
+  def proprio(self, d: mjx.Data, info: dict) -> jax.Array:
+    fingers = self.controller.finger_q(d)                                     # [2, 2]
+    length = self.episode_length
+    t = (1.0 - info["step"] / max(length - 1, 1)) * 2.0 - 1.0
+    t = jnp.broadcast_to(t, (2, 1)).astype(jnp.float32)
+    return jnp.concatenate([info["gripper_open"][:, None], fingers, t], axis=-1)
+
+  def _observe(self, d: mjx.Data, info: dict) -> dict[str, jax.Array]:
+    obs = {"proprio": self.proprio(d, info)}
+    if self.renderer is not None:
+      img = self.renderer(self.mjx_model, d)
+      obs.update(rgb=img["rgb"], depth=img["depth"], points=img["points"], valid=img["valid"],
+                 segmentation=img["geom_id"])
+    return obs
+
+
+def make_config(**overrides: Any) -> EnvConfig:
+  return _replace(EnvConfig(), overrides, "envs.load")
+
+
+def load(name: str, **overrides: Any) -> Env:
+  """Build the env of a registered task. Overrides are EnvConfig fields; nested ones as dicts.
+
+  Example: `load("push_box", camera={"height": 64, "width": 64}, controller={"move_substeps": 60})`.
+  """
+  if name not in task_base.REGISTRY:
+    raise ValueError(f"unknown task {name!r}; known tasks: {sorted(task_base.REGISTRY)}")
+  config = make_config(**overrides)
+  return Env(task_base.REGISTRY[name](**config.task), config)
