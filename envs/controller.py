@@ -38,7 +38,8 @@ class ControllerConfig:
   settle_substeps: int = 10
   gripper_substeps: int = 30
   lift_height: float = 0.1        # metres above the higher of start/target for the waypoint path
-  grasp_margin: float = 0.012     # the TCP may be this far outside a body's geom and still grasp it
+  grasp_margin: float = 0.012     # TCP may be this far outside a body's geom and still grasp it
+                                  # (default for bodies without TaskAssets.grasp_margins)
   ik: robot.IKConfig = robot.IKConfig()
 
   def validate(self) -> None:
@@ -115,18 +116,21 @@ class GraspGeoms:
   slot: np.ndarray    # [NG] index into SceneIndex.graspable_body
   type: np.ndarray    # [NG] mjtGeom
   size: np.ndarray    # [NG, 3]
+  margin: np.ndarray  # [NG] how far outside the geom the TCP may be
 
 
-def grasp_geoms(m: mujoco.MjModel, index: scene_lib.SceneIndex) -> GraspGeoms:
+def grasp_geoms(m: mujoco.MjModel, index: scene_lib.SceneIndex, default_margin: float) -> GraspGeoms:
   geoms, slots = [], []
   for slot, body in enumerate(index.graspable_body):
     for g in np.nonzero(m.geom_bodyid == body)[0]:
       if m.geom_contype[g] or m.geom_conaffinity[g]:   # only geoms that physically exist
         geoms.append(g)
         slots.append(slot)
-  geoms = np.array(geoms, dtype=np.int32)
-  return GraspGeoms(geom=geoms, slot=np.array(slots, dtype=np.int32),
-                    type=np.array(m.geom_type[geoms]), size=np.array(m.geom_size[geoms]))
+  geoms, slots = np.array(geoms, dtype=np.int32), np.array(slots, dtype=np.int32)
+  margins = (np.full(len(index.graspable_names), default_margin) if index.grasp_margins is None
+             else index.grasp_margins)
+  return GraspGeoms(geom=geoms, slot=slots, type=np.array(m.geom_type[geoms]),
+                    size=np.array(m.geom_size[geoms]), margin=np.asarray(margins, float)[slots])
 
 
 def _inside_distance(p_local, gtype, size):
@@ -146,16 +150,16 @@ def _inside_distance(p_local, gtype, size):
       [box, sphere, capsule, cylinder, ellipsoid], 1e3)
 
 
-def grasp_candidate(d: mjx.Data, tcp_pos: jax.Array, table: GraspGeoms, num_slots: int,
-                    margin: float) -> jax.Array:
-  """Graspable body slot whose geom contains the TCP (within margin), or -1."""
+def grasp_candidate(d: mjx.Data, tcp_pos: jax.Array, table: GraspGeoms) -> jax.Array:
+  """Graspable body slot whose geom contains the TCP (within that body's margin), or -1."""
   if table.geom.size == 0:
     return jnp.array(-1, jnp.int32)
   xpos, xmat = d.geom_xpos[table.geom], d.geom_xmat[table.geom]
   local = jnp.einsum("gji,gj->gi", xmat, tcp_pos[None] - xpos)
   dist = jax.vmap(_inside_distance)(local, jnp.asarray(table.type), jnp.asarray(table.size))
-  best = jnp.argmin(dist)
-  return jnp.where(dist[best] <= margin, jnp.asarray(table.slot)[best], -1).astype(jnp.int32)
+  excess = dist - jnp.asarray(table.margin, dist.dtype)
+  best = jnp.argmin(excess)
+  return jnp.where(excess[best] <= 0, jnp.asarray(table.slot)[best], -1).astype(jnp.int32)
 
 
 def weld_pose(d: mjx.Data, hand_body, obj_body) -> jax.Array:
@@ -224,9 +228,7 @@ class Controller:
 
     closing = was_open & ~gripper_open & (held < 0)
     tcp_pos, _ = self.tcp_pose(d)
-    num_slots = len(idx.graspable_names)
-    cand = jax.vmap(lambda p: grasp_candidate(d, p, self.grasp_table, num_slots, cfg.grasp_margin))(
-        tcp_pos)
+    cand = jax.vmap(lambda p: grasp_candidate(d, p, self.grasp_table))(tcp_pos)
     new_held = jnp.where(closing, cand, held)
     eq_data = self._attach(d, eq_data, held, new_held)
     d = d.replace(eq_active=self._eq_active(d, new_held))

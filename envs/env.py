@@ -71,8 +71,8 @@ class Env:
     self.mj_model, self.index = scene_lib.build(task.assets(), config.scene)
     self.mjx_model = mjx.put_model(self.mj_model)
     task.bind(task_base.Bound(self.mj_model, self.index))
-    self.controller = controller_lib.Controller(
-        self.index, controller_lib.grasp_geoms(self.mj_model, self.index), config.controller)
+    grasp_table = controller_lib.grasp_geoms(self.mj_model, self.index, config.controller.grasp_margin)
+    self.controller = controller_lib.Controller(self.index, grasp_table, config.controller)
     self.renderer = cameras.make_renderer(self.mj_model, config.camera) if config.render else None
     self.episode_length = config.episode_length or task.episode_length
     if self.episode_length < 1:
@@ -126,6 +126,7 @@ class Env:
         self.mjx_model, state.data, state.info["eq_data"], state.info["held"], action)
     info = {**state.info, "step": state.info["step"] + 1, "eq_data": eq_data, "held": held,
             "gripper_open": (action[:, 7] > 0.5).astype(jnp.float32)}
+    info["task"] = self.task.update(d, info)
     success = self.task.success(d, info)
     done = success | (info["step"] >= self.episode_length)
     metrics = {"success": success, "ik_pos_err": pos_err, "ik_rot_err": rot_err}

@@ -29,6 +29,9 @@ class TaskAssets:
   worldbody: str = ""
   graspable: tuple[str, ...] = ()   # body names the grippers can attach
   assets: str = ""                  # extra <asset> content (materials)
+  # Per graspable body: how far (m) the TCP may be outside the body's geoms when the gripper closes
+  # and still attach it. None = the controller's default (ControllerConfig.grasp_margin) for all.
+  grasp_margins: tuple[float, ...] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +149,7 @@ class SceneIndex:
   base_rot: np.ndarray          # [2, 3, 3]
   graspable_body: np.ndarray    # [G]
   graspable_names: tuple[str, ...]
+  grasp_margins: np.ndarray | None  # [G] or None (controller default)
   weld_eq: np.ndarray           # [2, G] equality id of (arm, graspable body)
 
 
@@ -168,6 +172,9 @@ def index_scene(m: mujoco.MjModel, task: TaskAssets, config: SceneConfig) -> Sce
     mujoco.mju_quat2Mat(mat, q)
     base_rot.append(mat.reshape(3, 3))
   graspable = [_id(m, B, b) for b in task.graspable]
+  if task.grasp_margins is not None and len(task.grasp_margins) != len(task.graspable):
+    raise ValueError(f"TaskAssets.grasp_margins must have one entry per graspable body "
+                     f"({len(task.graspable)}), got {len(task.grasp_margins)}")
   welds = [[_id(m, E, f"grasp_{a}_{b}") for b in task.graspable] for a in robot.ARMS]
   return SceneIndex(
       arm_qpos_adr=m.jnt_qposadr[np.array(joints)],
@@ -181,6 +188,7 @@ def index_scene(m: mujoco.MjModel, task: TaskAssets, config: SceneConfig) -> Sce
       base_rot=np.stack(base_rot),
       graspable_body=np.array(graspable, dtype=np.int32).reshape(-1),
       graspable_names=tuple(task.graspable),
+      grasp_margins=None if task.grasp_margins is None else np.asarray(task.grasp_margins, float),
       weld_eq=np.array(welds, dtype=np.int32).reshape(2, len(graspable)),
   )
 

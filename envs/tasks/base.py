@@ -102,6 +102,10 @@ class Task:
     """Place the objects. Returns (qpos [nq], task_state: dict of arrays)."""
     raise NotImplementedError
 
+  def update(self, data: mjx.Data, info: dict) -> dict:
+    """New task state after a keyframe (e.g. latch 'button was pressed'); default: unchanged."""
+    return info["task"]
+
   def success(self, data: mjx.Data, info: dict) -> jax.Array:
     """Bool scalar from the physics state (info has 'task', 'held', 'variation')."""
     raise NotImplementedError

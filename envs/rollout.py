@@ -1,0 +1,98 @@
+"""Batched, jitted keyframe rollouts of a policy in an env (one `lax.scan` over keyframes).
+
+A policy here is `policy(env, state, rng) -> action [2, 9]` for one env; `rollout` vmaps it. The
+scripted expert, a no-op (hold still) and a random-keyframe policy are provided; the evaluation of
+learned policies (anybimanual_jax.evaluation) builds on the same loop.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from envs import controller as controller_lib
+from envs import env as env_lib
+from envs import robot
+
+Policy = Callable[[env_lib.Env, env_lib.State, jax.Array], jax.Array]
+
+# Workspace box where random keyframes are drawn (world frame, metres): above the table.
+RANDOM_LOW = (-0.05, -0.35, 0.76)
+RANDOM_HIGH = (0.5, 0.35, 1.15)
+
+
+def expert_policy(env: env_lib.Env, state: env_lib.State, rng: jax.Array) -> jax.Array:
+  del rng
+  return env.expert_action(state)
+
+
+def noop_policy(env: env_lib.Env, state: env_lib.State, rng: jax.Array) -> jax.Array:
+  """Hold still: the current TCP poses, gripper states unchanged, straight paths."""
+  del rng
+  pos, mat = env.controller.tcp_pose(state.data)
+  quat = jax.vmap(robot.mat_to_quat)(mat)
+  return controller_lib.make_action(pos, quat, state.info["gripper_open"], jnp.ones(2))
+
+
+def random_policy(env: env_lib.Env, state: env_lib.State, rng: jax.Array) -> jax.Array:
+  """Uniform positions in the workspace box, random orientations and gripper states."""
+  del env, state
+  k_pos, k_quat, k_grip, k_col = jax.random.split(rng, 4)
+  pos = jax.random.uniform(k_pos, (2, 3), minval=jnp.array(RANDOM_LOW), maxval=jnp.array(RANDOM_HIGH))
+  quat = jax.random.normal(k_quat, (2, 4))
+  grip = jax.random.bernoulli(k_grip, 0.5, (2,)).astype(jnp.float32)
+  col = jax.random.bernoulli(k_col, 0.5, (2,)).astype(jnp.float32)
+  return controller_lib.make_action(pos, quat, grip, col)
+
+
+def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Array,
+            num_steps: int | None = None, record_obs: bool = False):
+  """Runs B episodes in parallel, stopping each at success (later actions are ignored).
+
+  Args:
+    env: the environment.
+    policy: per-env policy function.
+    rng: PRNG key; split into reset keys and per-step policy keys.
+    variations: int [B] variation of each episode.
+    num_steps: keyframes to run (default: the env's episode length).
+    record_obs: also return the per-keyframe observations and actions (the demo recorder uses it).
+
+  Returns:
+    dict with success [B] bool, steps [B] (keyframes until success or the budget), and, with
+    record_obs, obs (each [T+1, B, ...]: the observation before each keyframe and the final one) and
+    actions [T, B, 2, 9].
+  """
+  num_steps = num_steps or env.episode_length
+  variations = jnp.asarray(variations, jnp.int32)
+  batch = variations.shape[0]
+  k_reset, k_policy = jax.random.split(rng)
+  state = jax.vmap(env.reset)(jax.random.split(k_reset, batch), variations)
+
+  def one_step(state, key):
+    keys = jax.random.split(key, batch)
+    action = jax.vmap(lambda s, k: policy(env, s, k))(state, keys)
+    new = jax.vmap(env.step)(state, action)
+    finished = state.metrics["success"]
+    # Episodes that already succeeded stay as they were (no more actions are executed).
+    new = jax.tree.map(lambda a, b: jnp.where(_bcast(finished, a), a, b), state, new)
+    out = (state.obs, action) if record_obs else None
+    return new, out
+
+  state, trace = jax.lax.scan(one_step, state, jax.random.split(k_policy, num_steps))
+  success = state.metrics["success"]
+  result = {"success": success, "steps": state.info["step"]}
+  if record_obs:
+    obs, actions = trace
+    result["obs"] = jax.tree.map(lambda seq, last: jnp.concatenate([seq, last[None]]), obs, state.obs)
+    result["actions"] = actions
+  return result
+
+
+def _bcast(flag, x):
+  return flag.reshape(flag.shape + (1,) * (x.ndim - flag.ndim))
+
+
+def success_rate(env: env_lib.Env, policy: Policy, rng: jax.Array, variations,
+                 num_steps: int | None = None) -> jax.Array:
+  return jnp.mean(rollout(env, policy, rng, variations, num_steps)["success"])
