@@ -23,7 +23,20 @@ torch_linear_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "unifo
 LAYER_NORM_EPS = 1e-5  # torch default
 
 
-def attend(q, k, v, mask=None, *, implementation=None, dropout_rate=0.0, dropout_rng=None):
+def pack_valid_keys(k, v, mask):
+    """Reorders keys/values so that the valid ones (mask True) come first, in order.
+
+    Attention is invariant to the order of its keys, so masked attention equals attention over the
+    packed keys with `key_value_seq_lengths = mask.sum(1)`, which cuDNN flash attention supports
+    (it rejects a broadcast boolean mask). Returns (k, v, lengths [B] int32).
+    """
+    order = jnp.argsort(~mask, axis=1, stable=True)[:, :, None, None]
+    lengths = mask.sum(axis=1).astype(jnp.int32)
+    return jnp.take_along_axis(k, order, axis=1), jnp.take_along_axis(v, order, axis=1), lengths
+
+
+def attend(q, k, v, mask=None, *, implementation=None, dropout_rate=0.0, dropout_rng=None,
+           pack_keys=None):
     """Multi-head attention on `[B, T, N, H]` queries and `[B, S, N, H]` keys/values.
 
     Args:
@@ -31,16 +44,22 @@ def attend(q, k, v, mask=None, *, implementation=None, dropout_rate=0.0, dropout
       implementation: passed to `jax.nn.dot_product_attention` (None, 'xla', 'cudnn').
       dropout_rate, dropout_rng: when both are set, dropout on the attention probabilities (explicit
         float32 softmax; the attention matrix is materialised).
+      pack_keys: express `mask` as key lengths after `pack_valid_keys` (default: with 'cudnn').
     Returns:
       `[B, T, N, H]` in the dtype of `v`.
     """
-    mask4 = None if mask is None else mask[:, None, None, :]
     if dropout_rng is None or dropout_rate == 0.0:
-        return jax.nn.dot_product_attention(q, k, v, mask=mask4, implementation=implementation)
+        lengths = None
+        if mask is not None and (implementation == "cudnn" if pack_keys is None else pack_keys):
+            k, v, lengths = pack_valid_keys(k, v, mask)
+            mask = None
+        mask4 = None if mask is None else mask[:, None, None, :]
+        return jax.nn.dot_product_attention(q, k, v, mask=mask4, key_value_seq_lengths=lengths,
+                                            implementation=implementation)
     scale = q.shape[-1] ** -0.5
     logits = jnp.einsum("btnh,bsnh->bnts", q, k, preferred_element_type=jnp.float32) * scale
-    if mask4 is not None:
-        logits = jnp.where(mask4, logits, jnp.finfo(jnp.float32).min)
+    if mask is not None:
+        logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
     probs = jax.nn.softmax(logits, axis=-1)
     keep = jax.random.bernoulli(dropout_rng, 1.0 - dropout_rate, probs.shape)
     probs = jnp.where(keep, probs / (1.0 - dropout_rate), 0.0).astype(v.dtype)
