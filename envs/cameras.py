@@ -391,10 +391,20 @@ class Renderer:
       ts.append(jnp.where(visible[sel][None], t, jnp.inf))
     order = np.concatenate([np.nonzero(self.geom_types == g)[0] for g in np.unique(self.geom_types)])
     t = jnp.concatenate(ts, axis=-1) if len(ts) > 1 else ts[0]  # [R, G] in `order`
-    k = jnp.argmin(t, axis=-1)
-    best = jnp.min(t, axis=-1)
-    gid = jnp.asarray(ids[order], jnp.int32)[k]
+    gid = jnp.broadcast_to(jnp.asarray(ids[order], jnp.int32), t.shape)
+    best, gid = _min_with_id(t, gid)
     return best, jnp.where(jnp.isinf(best), -1, gid)
+
+
+def _min_with_id(t: jax.Array, ids: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """(min, id at the min) over the last axis in one variadic reduction, so the distances feeding it are
+  computed once (a separate min and argmin can make XLA evaluate the whole intersection math twice).
+  Ties go to the smaller id."""
+  def pick(a, b):
+    take_a = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))
+    return jnp.where(take_a, a[0], b[0]), jnp.where(take_a, a[1], b[1])
+  return jax.lax.reduce((t, ids), (jnp.array(jnp.inf, t.dtype), jnp.array(np.iinfo(np.int32).max, ids.dtype)),
+                        pick, (t.ndim - 1,))
 
 
 def make_renderer(mj_model: mujoco.MjModel, config: CameraConfig = CameraConfig()) -> Renderer:
