@@ -21,6 +21,8 @@ import jax.numpy as jnp
 # torch.nn.Linear's default init (kaiming-uniform with a = sqrt(5)) = U(+-1/sqrt(fan_in)).
 torch_linear_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 LAYER_NORM_EPS = 1e-5  # torch default
+# cuDNN flash attention (as called by jax) rejects sequence lengths such as 8077: pad to a multiple.
+CUDNN_SEQ_MULTIPLE = 64
 
 
 def pack_valid_keys(k, v, mask):
@@ -35,8 +37,27 @@ def pack_valid_keys(k, v, mask):
     return jnp.take_along_axis(k, order, axis=1), jnp.take_along_axis(v, order, axis=1), lengths
 
 
+def _pad_seq(x, multiple):
+    pad = -x.shape[1] % multiple
+    return jnp.pad(x, [(0, 0), (0, pad), (0, 0), (0, 0)]) if pad else x
+
+
+def _attend_cudnn(q, k, v, mask, multiple=CUDNN_SEQ_MULTIPLE):
+    """cuDNN flash attention: mask as key lengths (packed keys), sequences padded to `multiple`."""
+    if mask is None:
+        lengths = jnp.full((k.shape[0],), k.shape[1], jnp.int32)
+    else:
+        k, v, lengths = pack_valid_keys(k, v, mask)
+    t = q.shape[1]
+    out = jax.nn.dot_product_attention(
+        _pad_seq(q, multiple), _pad_seq(k, multiple), _pad_seq(v, multiple),
+        query_seq_lengths=jnp.full((q.shape[0],), t, jnp.int32), key_value_seq_lengths=lengths,
+        implementation="cudnn")
+    return out[:, :t]
+
+
 def attend(q, k, v, mask=None, *, implementation=None, dropout_rate=0.0, dropout_rng=None,
-           pack_keys=None):
+           pack_keys=False):
     """Multi-head attention on `[B, T, N, H]` queries and `[B, S, N, H]` keys/values.
 
     Args:
@@ -44,13 +65,15 @@ def attend(q, k, v, mask=None, *, implementation=None, dropout_rate=0.0, dropout
       implementation: passed to `jax.nn.dot_product_attention` (None, 'xla', 'cudnn').
       dropout_rate, dropout_rng: when both are set, dropout on the attention probabilities (explicit
         float32 softmax; the attention matrix is materialised).
-      pack_keys: express `mask` as key lengths after `pack_valid_keys` (default: with 'cudnn').
+      pack_keys: express `mask` as key lengths after `pack_valid_keys` (always done for 'cudnn').
     Returns:
       `[B, T, N, H]` in the dtype of `v`.
     """
     if dropout_rng is None or dropout_rate == 0.0:
+        if implementation == "cudnn":
+            return _attend_cudnn(q, k, v, mask)
         lengths = None
-        if mask is not None and (implementation == "cudnn" if pack_keys is None else pack_keys):
+        if mask is not None and pack_keys:
             k, v, lengths = pack_valid_keys(k, v, mask)
             mask = None
         mask4 = None if mask is None else mask[:, None, None, :]
