@@ -24,6 +24,10 @@ Two ray casters give the same hits on the primitives both support:
 * ``"mjx"``: ``mujoco.mjx.ray`` vmapped over pixels (no cylinders: rays pass through them; meshes are
   brute-force triangles).
 
+Measured (real scene, 24 geoms, six 128x128 cameras): on one H100 the fast caster rendered 17.6k
+env-frames/s at 64 envs against 9.8k for ``"mjx"``; on 2 CPU cores about 2x ``"mjx"`` as well. Cameras must
+sit outside every geom (the capsule test assumes rays start outside it).
+
 This module imports nothing from ``anybimanual_jax`` (envs/ stands alone).
 """
 from __future__ import annotations
