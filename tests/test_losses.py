@@ -1,6 +1,7 @@
 """Losses against values worked out by hand on tiny inputs (V=2, 4 rotation bins)."""
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -9,6 +10,9 @@ from anybimanual_jax.models import config as config_lib
 from anybimanual_jax.training import losses
 
 LOG2, LOG3, LOG5 = math.log(2.0), math.log(3.0), math.log(5.0)
+# jitted once per signature: eager dispatch compiles every primitive separately (slow on CPU)
+arm_losses = jax.jit(losses.arm_losses, static_argnums=2)
+bimanual_losses = jax.jit(losses.bimanual_losses)
 
 
 def _outputs_and_targets():
@@ -49,7 +53,7 @@ def test_flat_voxel_index_is_x_major():
 
 def test_arm_losses_match_hand_values():
     outputs, targets = _outputs_and_targets()
-    total, m = losses.arm_losses(outputs, targets)
+    total, m = arm_losses(outputs, targets)
     np.testing.assert_allclose(m["translation_loss"], np.mean(TRANS), rtol=1e-5)
     np.testing.assert_allclose(m["rotation_loss"], np.mean(ROT), rtol=1e-5)
     np.testing.assert_allclose(m["gripper_loss"], np.mean(GRIP), rtol=1e-5)
@@ -61,7 +65,7 @@ def test_arm_losses_match_hand_values():
 
 def test_arm_accuracies():
     outputs, targets = _outputs_and_targets()
-    _, m = losses.arm_losses(outputs, targets)
+    _, m = arm_losses(outputs, targets)
     assert float(m["translation_acc"]) == pytest.approx(0.5)   # ex 0 argmax 5 = target; ex 1 not
     # rotation argmaxes: ex 0 -> (0, 0, 3) vs (1, 0, 3); ex 1 -> (2, 2, 2) vs (2, 2, 0): 4 of 6
     assert float(m["rotation_acc"]) == pytest.approx(4 / 6)
@@ -72,7 +76,7 @@ def test_arm_accuracies():
 def test_loss_weights():
     outputs, targets = _outputs_and_targets()
     w = losses.LossWeights(translation=2.0, rotation=0.0, gripper=1.0, collision=0.5)
-    total, _ = losses.arm_losses(outputs, targets, w)
+    total, _ = arm_losses(outputs, targets, w)
     expected = 2 * np.mean(TRANS) + np.mean(GRIP) + 0.5 * np.mean(COLL)
     np.testing.assert_allclose(total, expected, rtol=1e-5)
 
@@ -84,7 +88,7 @@ def test_bimanual_losses_sum_arms():
     left_targets = targets._replace(gripper_open=jnp.array([1, 1]))   # ex 0 grip: p(1) = 1/4
     outputs2 = config_lib.QOutputs(*[stack(x, x) for x in outputs])
     targets2 = config_lib.Action(*[stack(a, b) for a, b in zip(targets, left_targets)])
-    total, m = losses.bimanual_losses(outputs2, targets2)
+    total, m = bimanual_losses(outputs2, targets2)
     right = np.mean(TRANS) + np.mean(ROT) + np.mean(GRIP) + np.mean(COLL)
     left_grip = np.mean([-math.log(0.25), LOG2])
     left = right - np.mean(GRIP) + left_grip
@@ -99,6 +103,6 @@ def test_bimanual_losses_sum_arms():
 def test_losses_are_float32_for_bf16_logits():
     outputs, targets = _outputs_and_targets()
     outputs = config_lib.QOutputs(*[x.astype(jnp.bfloat16) for x in outputs])
-    total, m = losses.arm_losses(outputs, targets)
+    total, m = arm_losses(outputs, targets)
     assert total.dtype == jnp.float32
     np.testing.assert_allclose(m["translation_loss"], np.mean(TRANS), rtol=2e-2)

@@ -200,15 +200,19 @@ def test_bf16_compute_keeps_float32_params(cfg, obs2, peract2_model):
 
 # ---- layers ------------------------------------------------------------------------------------------
 def test_patch_unembed_is_a_transposed_conv():
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, 3, 2, 3, 5))
-    layer = peract.PatchUnembed(4, 2)
-    params = layer.init(jax.random.PRNGKey(1), x)["params"]
-    params = {"kernel": params["kernel"],
-              "bias": jax.random.normal(jax.random.PRNGKey(2), (4,))}
-    y = layer.apply({"params": params}, x)
+    x = np.random.default_rng(0).normal(size=(2, 3, 2, 3, 5)).astype(np.float32)
+    params = {"kernel": np.random.default_rng(1).normal(size=(2, 2, 2, 5, 4)).astype(np.float32),
+              "bias": np.random.default_rng(2).normal(size=(4,)).astype(np.float32)}
     conv_t = nn.ConvTranspose(4, (2, 2, 2), strides=(2, 2, 2), padding="VALID")
     flipped = {"kernel": params["kernel"][::-1, ::-1, ::-1], "bias": params["bias"]}
-    np.testing.assert_allclose(y, conv_t.apply({"params": flipped}, x), rtol=1e-5, atol=1e-5)
+
+    @jax.jit
+    def both(params, flipped, x):
+        return (peract.PatchUnembed(4, 2).apply({"params": params}, x),
+                conv_t.apply({"params": flipped}, x))
+
+    y, y_ref = both(params, flipped, x)
+    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
     # y[2n + i] = x[n] @ kernel[i] + bias
     np.testing.assert_allclose(y[1, 3, 1, 4], x[1, 1, 0, 2] @ params["kernel"][1, 1, 0]
                                + params["bias"], rtol=1e-5, atol=1e-5)
@@ -223,9 +227,10 @@ def test_spatial_softmax_finds_peaks():
 def test_upsample_and_padding_variants(cfg, obs1):
     variant = cfg.replace(upsample="trilinear", conv_padding="replicate")
     model = peract.PerAct(variant)
-    params = _init(model, obs1)
-    assert "up_conv0" in params["upsampler"] and "up" not in params["upsampler"]
-    _check_outputs(jax.jit(model.apply)({"params": params}, obs1), cfg, (B,))
+    abstract = peract.abstract_params(model, obs1)
+    assert "up_conv0" in abstract["upsampler"] and "up" not in abstract["upsampler"]
+    init_apply = jax.jit(lambda key, obs: model.apply(model.init(key, obs), obs))  # one compile
+    _check_outputs(init_apply(_key(0), obs1), cfg, (B,))
 
 
 class _WideTokenWrapper(nn.Module):
@@ -341,12 +346,18 @@ def test_adam_steps_reduce_loss(cfg, obs2, peract2_model):
 def test_packed_keys_equal_masked_attention():
     """The cuDNN path (valid keys packed first + key lengths) equals masked attention."""
     from anybimanual_jax.models import perceiver
-    k = jax.random.split(jax.random.PRNGKey(0), 4)
-    q, key, val = (jax.random.normal(k[i], (2, s, 2, 8)) for i, s in ((0, 5), (1, 7), (2, 7)))
+    rng = np.random.default_rng(0)
+    q, key, val = (rng.normal(size=(2, s, 2, 8)).astype(np.float32) for s in (5, 7, 7))
     mask = jnp.array([[1, 0, 1, 1, 0, 1, 1], [0, 0, 1, 1, 1, 1, 1]], bool)
-    ref = perceiver.attend(q, key, val, mask, implementation="xla")
-    packed = perceiver.attend(q, key, val, mask, implementation="xla", pack_keys=True)
+
+    @jax.jit
+    def run(q, key, val, mask):
+        ref = perceiver.attend(q, key, val, mask, implementation="xla")
+        packed = perceiver.attend(q, key, val, mask, implementation="xla", pack_keys=True)
+        dense = jnp.einsum("btnh,bsnh->bnts", q, key) / np.sqrt(8)
+        probs = jax.nn.softmax(jnp.where(mask[:, None, None], dense, -1e30), axis=-1)
+        return ref, packed, jnp.einsum("bnts,bsnh->btnh", probs, val)
+
+    ref, packed, by_hand = run(q, key, val, mask)
     np.testing.assert_allclose(packed, ref, rtol=1e-5, atol=1e-5)
-    dense = jnp.einsum("btnh,bsnh->bnts", q, key) / np.sqrt(8)
-    probs = jax.nn.softmax(jnp.where(mask[:, None, None], dense, -1e30), axis=-1)
-    np.testing.assert_allclose(ref, jnp.einsum("bnts,bsnh->btnh", probs, val), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ref, by_hand, rtol=1e-5, atol=1e-5)

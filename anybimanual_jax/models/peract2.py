@@ -22,7 +22,6 @@ from __future__ import annotations
 from typing import Optional
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 from anybimanual_jax.models import config as config_lib
