@@ -199,7 +199,13 @@ class Controller:
 
   def execute(self, m: mjx.Model, d: mjx.Data, eq_data: jax.Array, held: jax.Array,
               action: jax.Array):
-    """Runs one keyframe. Returns (data, eq_data, held, ik_pos_err [2], ik_rot_err [2])."""
+    """Runs one keyframe.
+
+    Returns (data, eq_data, held, ik_pos_err [2], ik_rot_err [2], trace) where trace holds, for every
+    physics substep, the arms' joint velocities "qvel" [S, 2, 7] and the commanded gripper state
+    "gripper_open" [S, 2] (for keyframe discovery on dense trajectories; unused outputs are dropped
+    by XLA when the caller ignores them).
+    """
     cfg, idx = self.config, self.index
     waypoints, pos_err, rot_err = self.plan(d, action)                       # [2, 4, 7]
     m = m.replace(eq_data=eq_data)
@@ -221,9 +227,11 @@ class Controller:
       ctrl = d.ctrl.at[idx.arm_ctrl].set(q)
       ctrl = ctrl.at[idx.finger_ctrl].set(jnp.where(gripper_phase, finger_after, finger_before))
       d = d.replace(ctrl=ctrl, eq_active=jnp.where(gripper_phase, active_after, active_before))
-      return mjx.step(m, d), None
+      d = mjx.step(m, d)
+      open_now = d.ctrl[idx.finger_ctrl[:, 0]] > 0.5 * robot.FINGER_MAX
+      return d, {"qvel": d.qvel[idx.arm_dof_adr], "gripper_open": open_now}
 
-    d, _ = jax.lax.scan(substep, d, jnp.arange(1, cfg.substeps + 1, dtype=jnp.float32))
+    d, trace = jax.lax.scan(substep, d, jnp.arange(1, cfg.substeps + 1, dtype=jnp.float32))
     held = released
 
     closing = was_open & ~gripper_open & (held < 0)
@@ -232,7 +240,7 @@ class Controller:
     new_held = jnp.where(closing, cand, held)
     eq_data = self._attach(d, eq_data, held, new_held)
     d = d.replace(eq_active=self._eq_active(d, new_held))
-    return d, eq_data, new_held, pos_err, rot_err
+    return d, eq_data, new_held, pos_err, rot_err, trace
 
   def _eq_active(self, d: mjx.Data, held: jax.Array) -> jax.Array:
     """eq_active with exactly the welds of the held bodies switched on."""

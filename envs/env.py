@@ -6,7 +6,8 @@
 
 `State.obs` holds, for the six cameras in `cameras.CAMERA_NAMES` order: rgb [6,H,W,3] (0..255 floats),
 depth [6,H,W] (metres, z-depth, 0 = no hit), points [6,H,W,3] (world frame), valid [6,H,W] (ray hit
-something), segmentation [6,H,W] (geom id, -1 = none); and proprio [2,4] per arm (right, left):
+something), segmentation [6,H,W] (geom id, -1 = none), camera_pos [6,3] and camera_mat [6,3,3] (camera
+frames in the world, MuJoCo convention: looking along -z); and proprio [2,4] per arm (right, left):
 [gripper_open, finger joint 1, finger joint 2 (0..0.04 m), t] with t = (1 - k/(L-1)) * 2 - 1 after k of
 the episode's L keyframes.
 """
@@ -120,9 +121,13 @@ class Env:
 
   def step(self, state: State, action: jax.Array) -> State:
     """Execute one keyframe action [2, 9] for both arms (move arms, then grippers)."""
+    return self.step_with_trace(state, action)[0]
+
+  def step_with_trace(self, state: State, action: jax.Array):
+    """`step`, also returning the per-substep trace of the controller (see Controller.execute)."""
     action = controller_lib.check_action(action)
     action = jnp.nan_to_num(action.astype(jnp.float32))
-    d, eq_data, held, pos_err, rot_err = self.controller.execute(
+    d, eq_data, held, pos_err, rot_err, trace = self.controller.execute(
         self.mjx_model, state.data, state.info["eq_data"], state.info["held"], action)
     info = {**state.info, "step": state.info["step"] + 1, "eq_data": eq_data, "held": held,
             "gripper_open": (action[:, 7] > 0.5).astype(jnp.float32)}
@@ -130,8 +135,9 @@ class Env:
     success = self.task.success(d, info)
     done = success | (info["step"] >= self.episode_length)
     metrics = {"success": success, "ik_pos_err": pos_err, "ik_rot_err": rot_err}
-    return State(data=d, obs=self._observe(d, info), reward=success.astype(jnp.float32), done=done,
-                 metrics=metrics, info=info)
+    state = State(data=d, obs=self._observe(d, info), reward=success.astype(jnp.float32), done=done,
+                  metrics=metrics, info=info)
+    return state, trace
 
   def expert_action(self, state: State) -> jax.Array:
     return self.task.expert_action(state.data, state.info, state.info["step"])
@@ -148,8 +154,10 @@ class Env:
     obs = {"proprio": self.proprio(d, info)}
     if self.renderer is not None:
       img = self.renderer(self.mjx_model, d)
+      cam = self.renderer.cam_ids
       obs.update(rgb=img["rgb"], depth=img["depth"], points=img["points"], valid=img["valid"],
-                 segmentation=img["geom_id"])
+                 segmentation=img["geom_id"], camera_pos=d.cam_xpos[cam],
+                 camera_mat=d.cam_xmat[cam].reshape(-1, 3, 3))
     return obs
 
 

@@ -53,7 +53,9 @@ def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Ar
   Args:
     env: the environment.
     policy: per-env policy function.
-    rng: PRNG key; split into reset keys and per-step policy keys.
+    rng: one PRNG key (split into B episode keys), or B episode keys (shape [B]) so that an
+      episode's outcome depends only on its own key, not on the batch it runs in. Each episode key
+      gives the reset key (fold_in 0) and the policy key of keyframe k (fold_in 1, then k).
     variations: int [B] variation of each episode.
     num_steps: keyframes to run (default: the env's episode length).
     record_obs: also return the per-keyframe observations and actions (the demo recorder uses it).
@@ -66,12 +68,13 @@ def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Ar
   num_steps = num_steps or env.episode_length
   variations = jnp.asarray(variations, jnp.int32)
   batch = variations.shape[0]
-  k_reset, k_policy = jax.random.split(rng)
-  state = jax.vmap(env.reset)(jax.random.split(k_reset, batch), variations)
+  keys = rng if (rng.ndim == 1 and rng.shape[0] == batch) else jax.random.split(rng, batch)
+  fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
+  state = jax.vmap(env.reset)(fold(keys, 0), variations)
+  policy_keys = fold(keys, 1)
 
-  def one_step(state, key):
-    keys = jax.random.split(key, batch)
-    action = jax.vmap(lambda s, k: policy(env, s, k))(state, keys)
+  def one_step(state, k):
+    action = jax.vmap(lambda s, key: policy(env, s, key))(state, fold(policy_keys, k))
     new = jax.vmap(env.step)(state, action)
     finished = state.metrics["success"]
     # Episodes that already succeeded stay as they were (no more actions are executed).
@@ -79,7 +82,7 @@ def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Ar
     out = (state.obs, action) if record_obs else None
     return new, out
 
-  state, trace = jax.lax.scan(one_step, state, jax.random.split(k_policy, num_steps))
+  state, trace = jax.lax.scan(one_step, state, jnp.arange(num_steps))
   success = state.metrics["success"]
   result = {"success": success, "steps": state.info["step"]}
   if record_obs:

@@ -22,7 +22,8 @@ def test_reset_and_step_shapes(empty_env, empty_fns):
   h = w = 16
   c = len(cameras.CAMERA_NAMES)
   expected = {"rgb": (B, c, h, w, 3), "depth": (B, c, h, w), "points": (B, c, h, w, 3),
-              "valid": (B, c, h, w), "segmentation": (B, c, h, w), "proprio": (B, 2, 4)}
+              "valid": (B, c, h, w), "segmentation": (B, c, h, w), "proprio": (B, 2, 4),
+              "camera_pos": (B, c, 3), "camera_mat": (B, c, 3, 3)}
   assert {k: v.shape for k, v in state.obs.items()} == expected
   assert state.reward.shape == (B,) and state.done.shape == (B,)
   # Proprio at reset: gripper open, fingers open, t = 1.

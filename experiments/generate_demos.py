@@ -1,0 +1,102 @@
+"""Generate scripted expert demos for bimanual (or unimanual) tasks and write the demo dataset.
+
+    python -m experiments.generate_demos --tasks push_box,lift_ball --episodes 100 --out data/demos
+    python -m experiments.generate_demos --tasks all --episodes 100 --out data/demos
+
+For each task, seeds seed_offset, seed_offset + 1, ... are run in batches (variation = seed mod the
+number of variations) until `--episodes` successful demos exist; failed expert episodes are skipped
+and counted. The expert's success rate per task is printed and stored in the manifest. Already
+written episodes (same seed) are kept, so an interrupted run resumes where it stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+
+import envs
+from envs import demos
+
+
+def parse_tasks(spec: str, kind: str = "bimanual") -> list[str]:
+  known = envs.ALL_BIMANUAL_TASKS if kind == "bimanual" else envs.ALL_UNIMANUAL_TASKS
+  if spec == "all":
+    return list(known)
+  tasks = [t.strip() for t in spec.split(",") if t.strip()]
+  unknown = [t for t in tasks if t not in envs.REGISTRY]
+  if unknown:
+    raise SystemExit(f"--tasks: unknown tasks {unknown}; known {kind} tasks: {list(known)}")
+  return tasks
+
+
+def generate_task(task: str, episodes: int, out: str, image_size: int, batch_size: int,
+                  seed_offset: int = 0, max_attempts_factor: int = 3) -> dict:
+  env = envs.load(task, camera={"height": image_size, "width": image_size})
+  task_dir = os.path.join(out, task)
+  try:
+    manifest = demos.read_manifest(task_dir)
+    if manifest["camera"] != demos.camera_manifest(env):
+      raise SystemExit(f"{task_dir}: existing demos use camera {manifest['camera']}; choose another --out")
+  except FileNotFoundError:
+    manifest = demos.new_manifest(env)
+  done_seeds = {e["seed"] for e in manifest["episodes"]}
+  run = demos.make_expert_rollout(env)
+  tried = failed = 0
+  seed = seed_offset
+  max_seed = seed_offset + max_attempts_factor * episodes
+  bar = tqdm.tqdm(total=episodes, initial=min(len(done_seeds), episodes), desc=task, unit="demo")
+  start = time.time()
+  while len(manifest["episodes"]) < episodes and seed < max_seed:
+    seeds = []
+    while len(seeds) < batch_size and seed < max_seed:
+      if seed not in done_seeds:
+        seeds.append(seed)
+      seed += 1
+    if not seeds:
+      break
+    padded = seeds + [seeds[-1]] * (batch_size - len(seeds))       # one compiled batch shape
+    variations = demos.balanced_variations(padded, env.num_variations)
+    result = run(demos.episode_keys(padded), jnp.asarray(variations))
+    new, success = demos.to_episodes(env, result, seeds, variations[: len(seeds)])
+    tried += len(seeds)
+    failed += int(len(seeds) - success[: len(seeds)].sum())
+    for ep in new[: episodes - len(manifest["episodes"])]:
+      demos.write_episode(task_dir, ep, manifest)
+      done_seeds.add(ep.seed)
+      bar.update(1)
+  bar.close()
+  rate = (tried - failed) / max(tried, 1)
+  manifest["expert_success_rate"] = {"tried": tried, "succeeded": tried - failed, "rate": rate}
+  demos.write_manifest(task_dir, manifest)
+  info = demos.describe(manifest)
+  info.update(expert_success=rate, tried=tried, seconds=time.time() - start)
+  return info
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
+  parser.add_argument("--kind", default="bimanual", choices=("bimanual", "unimanual"),
+                      help="which task set 'all' means")
+  parser.add_argument("--episodes", type=int, default=100)
+  parser.add_argument("--out", default="data/demos")
+  parser.add_argument("--image-size", type=int, default=128)
+  parser.add_argument("--batch-size", type=int, default=32)
+  parser.add_argument("--seed-offset", type=int, default=0)
+  args = parser.parse_args(argv)
+  if args.episodes < 1 or args.batch_size < 1 or args.image_size < 1:
+    raise SystemExit("--episodes, --batch-size and --image-size must be >= 1")
+  for task in parse_tasks(args.tasks, args.kind):
+    info = generate_task(task, args.episodes, args.out, args.image_size, args.batch_size,
+                         args.seed_offset)
+    print(f"{task}: {info['episodes']} demos ({info['keyframes']} keyframes, "
+          f"{info['bytes_per_keyframe'] / 1e6:.2f} MB per keyframe); expert success "
+          f"{100 * info['expert_success']:.1f}% of {info['tried']} seeds; {info['seconds']:.0f} s")
+
+
+if __name__ == "__main__":
+  main()
