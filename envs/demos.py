@@ -164,9 +164,11 @@ def discover_keyframes(qvel: np.ndarray, gripper_open: np.ndarray, velocity_tol:
   A frame is a keyframe if either gripper's open state changed since the previous frame, or both arms
   are stopped (all joint velocities within `velocity_tol`, at this frame and the next, with the
   grippers unchanged over frames i-2 .. i+1 and no stop within the last `cooldown` frames), or it is
-  the last frame. Requiring the next frame to be still too keeps the slow start of a smooth motion
-  from counting as a stop. Keyframes with no motion between them (one pause, e.g. a stop and then a
-  gripper action) are one event: the later frame is kept.
+  the last frame. Two additions make it exact on our controller's trajectories: the next frame must
+  be still too (the slow start of a smooth motion is no stop), and a stop needs motion since the
+  previous keyframe (a long pause is one stop, not one every `cooldown` frames). Keyframes with no motion between them (one pause, e.g. a stop and then a
+  gripper action) are one event and the later frame is kept -- except that two gripper changes stay
+  two keyframes (a handover closes one gripper, then opens the other, without moving).
 
   Args:
     qvel: [N, 2, 7] joint velocities of both arms; gripper_open: [N, 2] bool.
@@ -174,22 +176,21 @@ def discover_keyframes(qvel: np.ndarray, gripper_open: np.ndarray, velocity_tol:
   n = qvel.shape[0]
   grip = np.asarray(gripper_open).astype(bool)
   still = np.all(np.abs(np.asarray(qvel)) <= velocity_tol, axis=(1, 2))          # [N]
-  raw: list[int] = []
+  events: list[tuple[int, bool]] = []   # (frame, includes a gripper change)
   buffer = 0
   for i in range(1, n):
     steady = bool(np.all(grip[max(i - 2, 0): i + 2] == grip[i]))
     changed = bool(np.any(grip[i] != grip[i - 1]))
-    stopped = buffer <= 0 and still[i] and i + 1 < n and still[i + 1] and steady
+    moved = not np.all(still[(events[-1][0] if events else 0): i])
+    stopped = buffer <= 0 and moved and still[i] and i + 1 < n and still[i + 1] and steady
     buffer = cooldown if stopped else buffer - 1
-    if changed or stopped or i == n - 1:
-      raw.append(i)
-  merged: list[int] = []
-  for k in raw:
-    if merged and np.all(still[merged[-1] + 1: k + 1]):
-      merged[-1] = k
+    if not (changed or stopped or i == n - 1):
+      continue
+    if events and np.all(still[events[-1][0] + 1: i + 1]) and not (events[-1][1] and changed):
+      events[-1] = (i, events[-1][1] or changed)
     else:
-      merged.append(k)
-  return merged
+      events.append((i, changed))
+  return [frame for frame, _ in events]
 
 
 # -------------------------------------------------------------------------------------------------
