@@ -47,6 +47,17 @@ class EnvConfig:
   render: bool = True                 # False: obs has proprio only (physics benchmarks, fast rollouts)
   episode_length: int | None = None   # keyframe budget; None = the task's default (25)
   task: dict[str, Any] = dataclasses.field(default_factory=dict)   # the task's own config overrides
+  # Unimanual tasks only: which arm acts; the other is parked (robot.PARK_Q) and its actions are
+  # replaced by "stay parked". parked_arm "present" keeps it visible (as in the bimanual scene),
+  # "removed" makes it invisible and collision-free.
+  acting_arm: str = "right"
+  parked_arm: str = "present"
+
+  def validate(self) -> None:
+    if self.acting_arm not in robot.ARMS:
+      raise ValueError(f"EnvConfig.acting_arm must be one of {robot.ARMS}, got {self.acting_arm!r}")
+    if self.parked_arm not in ("present", "removed"):
+      raise ValueError(f"EnvConfig.parked_arm must be 'present' or 'removed', got {self.parked_arm!r}")
 
 
 def _replace(obj, overrides: dict[str, Any], where: str):
@@ -67,9 +78,15 @@ class Env:
   """One MJX environment of a task. Static after construction; `reset` and `step` are pure."""
 
   def __init__(self, task: task_base.Task, config: EnvConfig = EnvConfig()):
+    config.validate()
     config.controller.validate()
     self.task, self.config = task, config
-    self.mj_model, self.index = scene_lib.build(task.assets(), config.scene)
+    # Unimanual tasks: index of the parked arm (None for bimanual tasks).
+    self.parked = (1 - robot.ARMS.index(config.acting_arm)) if task.kind == "unimanual" else None
+    scene_config = config.scene
+    if self.parked is not None and config.parked_arm == "removed":
+      scene_config = dataclasses.replace(scene_config, hidden_arm=robot.ARMS[self.parked])
+    self.mj_model, self.index = scene_lib.build(task.assets(), scene_config)
     self.mjx_model = mjx.put_model(self.mj_model)
     task.bind(task_base.Bound(self.mj_model, self.index))
     grasp_table = controller_lib.grasp_geoms(self.mj_model, self.index, config.controller.grasp_margin)
@@ -78,6 +95,17 @@ class Env:
     self.episode_length = config.episode_length or task.episode_length
     if self.episode_length < 1:
       raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+    self._park_action = None
+    if self.parked is not None:
+      p = self.parked
+      pos, rot = robot.forward_kinematics(jnp.asarray(robot.PARK_Q), jnp.asarray(self.index.base_pos[p]),
+                                          jnp.asarray(self.index.base_rot[p]))
+      self._park_action = jnp.concatenate([pos, robot.mat_to_quat(rot), jnp.ones(2)])   # open, straight
+
+  @property
+  def acting_arm(self) -> int | None:
+    """Index of the acting arm of a unimanual task (None for bimanual tasks)."""
+    return None if self.parked is None else 1 - self.parked
 
   @property
   def name(self) -> str:
@@ -103,7 +131,11 @@ class Env:
     qpos = qpos.at[idx.arm_qpos_adr].set(jnp.asarray(robot.HOME_Q, jnp.float32)[None])
     qpos = qpos.at[idx.finger_qpos_adr].set(robot.FINGER_MAX)
     qpos, task_state = self.task.initialize(rng_task, qpos, variation)
-    ctrl = d.ctrl.at[idx.arm_ctrl].set(jnp.asarray(robot.HOME_Q, jnp.float32)[None])
+    arm_q = jnp.stack([jnp.asarray(robot.HOME_Q, jnp.float32)] * 2)
+    if self.parked is not None:
+      arm_q = arm_q.at[self.parked].set(jnp.asarray(robot.PARK_Q, jnp.float32))
+      qpos = qpos.at[idx.arm_qpos_adr[self.parked]].set(arm_q[self.parked])
+    ctrl = d.ctrl.at[idx.arm_ctrl].set(arm_q)
     ctrl = ctrl.at[idx.finger_ctrl].set(robot.FINGER_MAX)
     d = mjx.forward(m, d.replace(qpos=qpos, ctrl=ctrl))
     info = {
@@ -127,6 +159,8 @@ class Env:
     """`step`, also returning the per-substep trace of the controller (see Controller.execute)."""
     action = controller_lib.check_action(action)
     action = jnp.nan_to_num(action.astype(jnp.float32))
+    if self.parked is not None:
+      action = action.at[self.parked].set(self._park_action)
     d, eq_data, held, pos_err, rot_err, trace = self.controller.execute(
         self.mjx_model, state.data, state.info["eq_data"], state.info["held"], action)
     info = {**state.info, "step": state.info["step"] + 1, "eq_data": eq_data, "held": held,

@@ -31,6 +31,9 @@ HAND_YAW = -np.pi / 4
 JOINT_LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 JOINT_UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 HOME_Q = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
+# Folded and turned away from the table: every link but the base stays outside the workspace box
+# (used for the idle arm of unimanual tasks).
+PARK_Q = np.array([2.83, 0.5, 0.0, -2.6, 0.0, 1.5, np.pi / 4])
 FINGER_MAX = 0.04  # each finger opens 0 .. 0.04 m
 NUM_JOINTS = 7
 
@@ -111,21 +114,25 @@ _JOINT_RGBA = "0.25 0.25 0.27 1"
 
 
 def arm_xml(arm: str, base_pos, base_quat, wrist_camera: str | None = None,
-            kp: float = 1000.0, kv: float = 40.0) -> tuple[str, str]:
+            kp: float = 1000.0, kv: float = 40.0, hidden: bool = False) -> tuple[str, str]:
   """MJCF of one arm: returns (worldbody fragment, actuator fragment).
 
   Joints are named `{prefix}joint1..7`, fingers `{prefix}finger_l` / `{prefix}finger_r`; the hand body
   is `{prefix}hand` and carries a site `{prefix}tcp` at the tool-centre point, with prefix = f"{arm}_".
   All arm bodies have gravity compensation (like a torque-controlled Panda), so the position servos
-  only fight inertia.
+  only fight inertia. `hidden` makes the arm invisible (alpha 0) and collision-free: "removed" from
+  the scene while keeping the model's layout (joints, actuators) the same.
   """
   if arm not in ARMS:
     raise ValueError(f"arm must be one of {ARMS}, got {arm!r}")
   prefix = f"{arm}_"
   visual = collision_attrs("visual")
+  attrs = (lambda cls: visual) if hidden else collision_attrs
+  arm_rgba = "0 0 0 0" if hidden else _ARM_RGBA
+  joint_rgba = "0 0 0 0" if hidden else _JOINT_RGBA
   lines = [f'<body name="{prefix}base" pos="{_fmt(base_pos)}" quat="{_fmt(base_quat)}">',
            f'<geom name="{prefix}base_geom" type="capsule" fromto="0 0 0 0 0 0.14" size="0.07" '
-           f'rgba="{_JOINT_RGBA}" {visual}/>']
+           f'rgba="{joint_rgba}" {visual}/>']
   parent_close = ["</body>"]
   for i in range(NUM_JOINTS):
     pos = np.array([DH_A[i], 0.0, 0.0])
@@ -135,19 +142,19 @@ def arm_xml(arm: str, base_pos, base_quat, wrist_camera: str | None = None,
     lo, hi = JOINT_LOWER[i], JOINT_UPPER[i]
     frm, to, rad = _LINK_CAPSULES[j]
     # links 1-4 stay near the base, outside the workspace: visual only
-    coll = visual if j < 5 else collision_attrs(f"{arm}_link")
+    coll = visual if j < 5 else attrs(f"{arm}_link")
     name = f"{prefix}link{j}_geom"
     lines.append(f'<body name="{prefix}link{j}" pos="{_fmt(pos)}" quat="{_fmt(quat)}" gravcomp="1">')
     lines.append(f'<joint name="{prefix}joint{j}" type="hinge" axis="0 0 1" range="{lo} {hi}" '
                  f'damping="2" armature="0.1"/>')
     lines.append(f'<geom name="{name}" type="capsule" fromto="{_fmt(frm)} {_fmt(to)}" size="{rad}" '
-                 f'rgba="{_ARM_RGBA if j % 2 else _JOINT_RGBA}" mass="{1.0 if j < 6 else 0.5}" {coll}/>')
+                 f'rgba="{arm_rgba if j % 2 else joint_rgba}" mass="{1.0 if j < 6 else 0.5}" {coll}/>')
     parent_close.append("</body>")
   # Hand: flange frame, rotated about z like the Panda hand. Gripper z = approach, y = finger axis.
   hand_quat = np.array([np.cos(HAND_YAW / 2), 0, 0, np.sin(HAND_YAW / 2)])
   lines.append(f'<body name="{prefix}hand" pos="0 0 {FLANGE_D}" quat="{_fmt(hand_quat)}" gravcomp="1">')
   lines.append(f'<geom name="{prefix}hand_geom" type="box" pos="0 0 0.03" size="0.025 0.095 0.028" '
-               f'rgba="{_ARM_RGBA}" mass="0.6" {collision_attrs(f"{arm}_hand")}/>')
+               f'rgba="{arm_rgba}" mass="0.6" {attrs(f"{arm}_hand")}/>')
   lines.append(f'<site name="{prefix}tcp" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0"/>')
   if wrist_camera:
     # Looks along the approach axis (+z of the hand), from just behind the palm, like RLBench's.
@@ -157,8 +164,8 @@ def arm_xml(arm: str, base_pos, base_quat, wrist_camera: str | None = None,
     lines.append(f'<joint name="{prefix}finger_{side}" type="slide" axis="0 {sign:g} 0" '
                  f'range="0 {FINGER_MAX}" damping="5" armature="0.05"/>')
     lines.append(f'<geom name="{prefix}finger_{side}_geom" type="box" pos="0 {0.008 * sign:g} 0.0225" '
-                 f'size="0.01 0.008 0.0225" rgba="{_JOINT_RGBA}" mass="0.05" friction="1.5 0.02 0.001" '
-                 f'{collision_attrs(f"{arm}_finger")}/>')
+                 f'size="0.01 0.008 0.0225" rgba="{joint_rgba}" mass="0.05" friction="1.5 0.02 0.001" '
+                 f'{attrs(f"{arm}_finger")}/>')
     lines.append("</body>")
   lines.append("</body>")  # hand
   lines.extend(parent_close[::-1])

@@ -45,8 +45,12 @@ class SceneConfig:
   camera_fovy: float = 45.0
   arm_kp: float = 1000.0            # joint position servo stiffness (N m / rad)
   arm_kv: float = 40.0              # and damping (N m s / rad)
+  hidden_arm: str | None = None     # "right" / "left": that arm is invisible and collision-free
 
   def validate(self) -> None:
+    if self.hidden_arm not in (None, *robot.ARMS):
+      raise ValueError(f"SceneConfig.hidden_arm must be None or one of {robot.ARMS}, "
+                       f"got {self.hidden_arm!r}")
     if self.timestep <= 0:
       raise ValueError(f"SceneConfig.timestep must be > 0, got {self.timestep}")
     for field in ("solver_iterations", "ls_iterations"):
@@ -92,7 +96,7 @@ def scene_xml(task: TaskAssets, config: SceneConfig = SceneConfig()) -> str:
   for arm in robot.ARMS:
     pos, quat = arm_base_pose(arm, config)
     body, act = robot.arm_xml(arm, pos, quat, wrist_camera=f"wrist_{arm}", kp=config.arm_kp,
-                              kv=config.arm_kv)
+                              kv=config.arm_kv, hidden=arm == config.hidden_arm)
     arms_body.append(body)
     arms_act.append(act)
   welds = "\n".join(
