@@ -21,13 +21,13 @@ import io
 import json
 import math
 import os
-import tempfile
 from typing import Callable, Iterable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anybimanual_jax import fileio
 from anybimanual_jax import geometry
 from anybimanual_jax.models import config as model_config
 from anybimanual_jax.models import peract
@@ -218,28 +218,18 @@ def markdown_table(rows: list[dict]) -> str:
   return "\n".join(lines) + "\n"
 
 
-def _atomic_text(path: str, text: str) -> None:
-  directory = os.path.dirname(os.path.abspath(path))
-  os.makedirs(directory, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=directory)
-  with os.fdopen(fd, "w") as f:
-    f.write(text)
-  os.chmod(tmp, 0o644)
-  os.replace(tmp, path)
-
-
 def write_results(out_dir: str, records: list[EpisodeRecord], header: str = "") -> list[dict]:
   """Writes results.md / results.csv / results.json / episodes.jsonl into out_dir; returns rows."""
   rows = summarize(records)
-  _atomic_text(os.path.join(out_dir, "results.md"), (header + "\n\n" if header else "") +
+  fileio.atomic_write_text(os.path.join(out_dir, "results.md"), (header + "\n\n" if header else "") +
                markdown_table(rows))
   buf = io.StringIO()
   writer = csv.DictWriter(buf, fieldnames=["name", "kind", "success", "ci_low", "ci_high",
                                            "successes", "episodes"], extrasaction="ignore")
   writer.writeheader()
   writer.writerows(rows)
-  _atomic_text(os.path.join(out_dir, "results.csv"), buf.getvalue())
-  _atomic_text(os.path.join(out_dir, "results.json"), json.dumps(rows, indent=1))
-  _atomic_text(os.path.join(out_dir, "episodes.jsonl"),
+  fileio.atomic_write_text(os.path.join(out_dir, "results.csv"), buf.getvalue())
+  fileio.atomic_write_text(os.path.join(out_dir, "results.json"), json.dumps(rows, indent=1))
+  fileio.atomic_write_text(os.path.join(out_dir, "episodes.jsonl"),
                "".join(json.dumps(r._asdict()) + "\n" for r in records))
   return rows

@@ -4,28 +4,12 @@ translation heatmap. Pillow / matplotlib only, on the host; files are written at
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 
+from anybimanual_jax import fileio
+
 CAMERA_GRID = (2, 3)   # rows x columns of the six camera tiles
-
-
-def _atomic(path: str, write) -> str:
-  directory = os.path.dirname(os.path.abspath(path))
-  os.makedirs(directory, exist_ok=True)
-  suffix = os.path.splitext(path)[1]
-  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=directory)
-  os.close(fd)
-  try:
-    write(tmp)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
-  return path
 
 
 def tile_cameras(rgb: np.ndarray) -> np.ndarray:
@@ -50,10 +34,10 @@ def camera_video(rgb_frames: np.ndarray, path: str, seconds_per_frame: float = 0
   if not frames:
     raise ValueError("rgb_frames is empty")
 
-  def write(tmp):
-    frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:],
+  def write(f):
+    frames[0].save(f, format="GIF", save_all=True, append_images=frames[1:],
                    duration=int(1000 * seconds_per_frame), loop=0)
-  return _atomic(path, write)
+  return str(fileio.atomic_write(path, write))
 
 
 def heatmap_figure(voxels: np.ndarray, translation_logits: np.ndarray, path: str,
@@ -96,6 +80,7 @@ def heatmap_figure(voxels: np.ndarray, translation_logits: np.ndarray, path: str
       axis.set(xlim=(0, v), ylim=(0, v), zlim=(0, v))
       axis.view_init(elev=35, azim=-150)
   fig.tight_layout()
-  out = _atomic(path, lambda tmp: fig.savefig(tmp, dpi=80, format=os.path.splitext(path)[1][1:]))
+  out = str(fileio.atomic_write(path, lambda f: fig.savefig(f, dpi=80,
+                                                            format=os.path.splitext(path)[1][1:])))
   plt.close(fig)
   return out
