@@ -46,19 +46,31 @@ def random_policy(env: env_lib.Env, state: env_lib.State, rng: jax.Array) -> jax
   return controller_lib.make_action(pos, quat, grip, col)
 
 
+def switch_policy(policies: tuple[Policy, ...]) -> Policy:
+  """One policy that runs `policies[state.info["policy"]]`: different policies in one compiled
+  rollout (episode b uses `policy_index[b]` of `rollout`). All branches are evaluated under vmap,
+  so combine only cheap policies (expert / no-op / random)."""
+  def policy(env, state, rng):
+    branches = [lambda s, k, p=p: p(env, s, k) for p in policies]
+    return jax.lax.switch(state.info["policy"], branches, state, rng)
+  return policy
+
+
 def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Array,
-            num_steps: int | None = None, record_obs: bool = False):
+            num_steps: int | None = None, record_obs: bool = False,
+            policy_index: jax.Array | None = None):
   """Runs B episodes in parallel, stopping each at success (later actions are ignored).
 
   Args:
     env: the environment.
-    policy: per-env policy function.
+    policy: per-env policy function (see `switch_policy` to mix several in one rollout).
     rng: one PRNG key (split into B episode keys), or B episode keys (shape [B]) so that an
       episode's outcome depends only on its own key, not on the batch it runs in. Each episode key
       gives the reset key (fold_in 0) and the policy key of keyframe k (fold_in 1, then k).
     variations: int [B] variation of each episode.
     num_steps: keyframes to run (default: the env's episode length).
     record_obs: also return the per-keyframe observations and actions (the demo recorder uses it).
+    policy_index: int [B], stored in `state.info["policy"]` for `switch_policy` (default zeros).
 
   Returns:
     dict with success [B] bool, steps [B] (keyframes until success or the budget), and, with
@@ -71,6 +83,8 @@ def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Ar
   keys = rng if (rng.ndim == 1 and rng.shape[0] == batch) else jax.random.split(rng, batch)
   fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
   state = jax.vmap(env.reset)(fold(keys, 0), variations)
+  index = jnp.zeros(batch, jnp.int32) if policy_index is None else jnp.asarray(policy_index, jnp.int32)
+  state = state.replace(info={**state.info, "policy": index})
   policy_keys = fold(keys, 1)
 
   def one_step(state, k):
