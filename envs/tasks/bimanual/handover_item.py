@@ -5,6 +5,10 @@ Scene: five elongated boxes (`item_red`, `item_green`, `item_blue`, `item_yellow
 half of the table (y < 0), long axes roughly along y (towards the other arm), side by side in five slots
 along x; each item is jittered in x, y and yaw, and the colour of each slot is a random permutation.
 
+The items are dense (1.2 kg): with the scene's few solver iterations, light items (0.15 kg at the
+default density) squeezed between a servoed hand and the table or each other by random keyframes made
+MJX blow up (NaN in 7 of 10 random episodes); 4x the mass left 1 in 10, 8x none.
+
 Roles: the RIGHT arm gives, the LEFT arm receives (as in RLBench2's handover tasks).
 
 Variations (5): which colour is to be handed over.
@@ -61,6 +65,7 @@ class HandoverItem(base.Task):
   def default_config(cls):
     return {
         "half_size": (0.12, 0.02, 0.02),   # item box half extents (long axis = item x)
+        "density": 3200.0,                 # kg/m^3: 1.2 kg items (see the module docstring)
         "slot_spacing": 0.11,              # x distance between neighbouring items
         "slot_x_centre": 0.2,
         "jitter_x": 0.01,
@@ -89,7 +94,8 @@ class HandoverItem(base.Task):
     hx, hy, hz = self.config["half_size"]
     bodies = "\n".join(
         f'<body name="{n}" pos="{0.1 * i} -0.2 {scene_lib.TABLE_HEIGHT + hz}"><freejoint/>'
-        f'<geom name="{n}_geom" class="object" type="box" size="{hx} {hy} {hz}" rgba="{_RGBA[c]}"/>'
+        f'<geom name="{n}_geom" class="object" type="box" size="{hx} {hy} {hz}" '
+        f'density="{self.config["density"]}" rgba="{_RGBA[c]}"/>'
         f'</body>' for i, (n, c) in enumerate(zip(self.item_names(), self.colours)))
     return scene_lib.TaskAssets(worldbody=bodies, graspable=self.item_names())
 

@@ -1,11 +1,14 @@
 """`press_buttons`: "push the {a} and {b} button" (RLBench2 bimanual push buttons).
 
 Scene: four push buttons of distinct colours (red, green, blue, yellow) on the table between the arms.
-A button is a dark housing (box) that stands on two horizontal slide joints (x, y: its placement, in qpos;
-heavily damped, so a shove moves it a few millimetres, and it neither tips nor falls) and a coloured cap
-(box) on a vertical slide joint with a preloaded spring: the cap sits against its upper stop, travels
-`travel` metres down when pushed, and pops back when released. Housing and cap are `furniture`: the
-grippers touch them, the table does not (so the housing needs no vertical support).
+A button is a dark housing - a base plate and a collar of four walls around a square hole - standing on
+two horizontal slide joints (x, y: its placement, in qpos; heavily damped, so a shove moves it a few
+millimetres, and it neither tips nor falls), and a coloured square cap inside the hole on a vertical
+slide joint with a preloaded spring: the cap rests against its upper stop a few millimetres below the
+rim, travels `travel` metres down when pushed and pops back when released. All parts are `furniture`:
+the grippers touch them, the table does not (so the housing needs no vertical support). The cap is
+recessed so that it takes a fingertip (the closed fingers fit into the hole) to press it: the palm or the
+side of a hand lands on the rim. This keeps random keyframes from pressing buttons by brushing them.
 
 Placement: four slots along y (the line between the two arm bases) at -1.5, -0.5, 0.5, 1.5 x `spacing`,
 each jittered in x and y; which colour sits in which slot is a random permutation per episode.
@@ -43,9 +46,15 @@ _RGBA = {"red": "0.85 0.15 0.15 1", "green": "0.2 0.7 0.25 1", "blue": "0.2 0.35
          "yellow": "0.92 0.8 0.15 1"}
 PAIRS = tuple(itertools.combinations(range(len(COLOURS)), 2))[:5]   # (r,g) (r,b) (r,y) (g,b) (g,y)
 
-# Geometry (metres).
-_HOUSING_HALF = (0.035, 0.035, 0.01)   # dark base, bottom on the table
-_CAP_HALF = (0.025, 0.025, 0.01)       # coloured cap, at rest directly on top of the housing
+# Geometry (metres, heights above the table top). A button: a square base plate, a collar (four walls)
+# around a square hole, and the cap inside the hole, its top `_RECESS` below the collar's rim at rest.
+_OUTER = 0.04            # half width of plate and collar
+_PLATE_TOP = 0.01
+_RIM = 0.045             # collar top
+_CAP_HALF_Z = 0.008
+_RECESS = 0.003
+_CAP_TOP = _RIM - _RECESS   # rest height of the cap top
+_HOUSING_HALF = (_OUTER, _OUTER)   # footprint (for placement checks)
 
 
 @base.register
@@ -60,11 +69,13 @@ class PressButtons(base.Task):
         "spacing": 0.15,          # y distance between neighbouring slots
         "jitter_y": 0.015,        # +- per button
         "x_range": (0.02, 0.36),  # button x, uniform per button
-        "travel": 0.02,           # cap stroke
+        "travel": 0.015,          # cap stroke
         "press_threshold": 0.01,  # how far down a cap must be to count as pressed
-        "press_depth": 0.015,     # expert: push the cap top this far below its rest height
+        "press_depth": 0.014,     # expert: push the cap top this far below its rest height
         "approach": 0.06,         # expert: height of the pre-press pose above the cap top
         "spring_stiffness": 150.0,   # N/m; preloaded by `travel` / 2 against the upper stop
+        "cap_half": 0.02,         # half width of the square cap
+        "hole_half": 0.024,       # half width of the hole in the collar (> cap_half)
     }
 
   def instructions(self):
@@ -73,21 +84,35 @@ class PressButtons(base.Task):
   # ---------------------------------------------------------------------------------------------
   def assets(self):
     cfg = self.config
-    hx, hy, hz = _HOUSING_HALF
-    cx, cy, cz = _CAP_HALF
+    if not cfg["cap_half"] < cfg["hole_half"] < _OUTER:
+      raise ValueError(f"press_buttons: need cap_half < hole_half < {_OUTER}, got {cfg['cap_half']}, "
+                       f"{cfg['hole_half']}")
+    max_travel = _CAP_TOP - 2 * _CAP_HALF_Z - _PLATE_TOP   # the cap stops above the base plate
+    if not 0 < cfg["press_threshold"] < cfg["travel"] <= max_travel:
+      raise ValueError(f"press_buttons: need 0 < press_threshold < travel <= {max_travel:g}, got "
+                       f"{cfg['press_threshold']}, {cfg['travel']}")
+    hole, wall = cfg["hole_half"], (_OUTER - cfg["hole_half"]) / 2
+    wall_z, wall_hz = (_PLATE_TOP + _RIM) / 2, (_RIM - _PLATE_TOP) / 2
+    dark = 'rgba="0.2 0.2 0.22 1"'
     bodies = []
     for c in COLOURS:
+      walls = "".join(
+          f'<geom name="button_{c}_wall{i}" class="furniture" type="box" pos="{px:g} {py:g} {wall_z:g}" '
+          f'size="{sx:g} {sy:g} {wall_hz:g}" {dark}/>'
+          for i, (px, py, sx, sy) in enumerate((
+              (0, hole + wall, _OUTER, wall), (0, -hole - wall, _OUTER, wall),
+              (hole + wall, 0, wall, hole), (-hole - wall, 0, wall, hole))))
       bodies.append(
           f'<body name="button_{c}" pos="0 0 {scene_lib.TABLE_HEIGHT}">'
           f'<joint name="button_{c}_x" type="slide" axis="1 0 0" damping="3000" armature="1"/>'
           f'<joint name="button_{c}_y" type="slide" axis="0 1 0" damping="3000" armature="1"/>'
-          f'<geom name="button_{c}_housing" class="furniture" type="box" pos="0 0 {hz}" '
-          f'size="{hx} {hy} {hz}" rgba="0.2 0.2 0.22 1"/>'
-          f'<body name="button_{c}_cap" pos="0 0 {2 * hz + cz}">'
+          f'<geom name="button_{c}_plate" class="furniture" type="box" pos="0 0 {_PLATE_TOP / 2:g}" '
+          f'size="{_OUTER} {_OUTER} {_PLATE_TOP / 2:g}" {dark}/>{walls}'
+          f'<body name="button_{c}_cap" pos="0 0 {_CAP_TOP - _CAP_HALF_Z:g}">'
           f'<joint name="button_{c}_press" type="slide" axis="0 0 1" range="{-cfg["travel"]} 0" '
           f'stiffness="{cfg["spring_stiffness"]}" springref="{cfg["travel"] / 2}" damping="3"/>'
-          f'<geom name="button_{c}_cap_geom" class="furniture" type="box" size="{cx} {cy} {cz}" '
-          f'rgba="{_RGBA[c]}"/>'
+          f'<geom name="button_{c}_cap_geom" class="furniture" type="box" '
+          f'size="{cfg["cap_half"]} {cfg["cap_half"]} {_CAP_HALF_Z}" rgba="{_RGBA[c]}"/>'
           f'</body></body>')
     return scene_lib.TaskAssets(worldbody="\n".join(bodies))
 
@@ -135,7 +160,7 @@ class PressButtons(base.Task):
     swap = xy[a, 1] > xy[b, 1]                                         # right arm gets the smaller y
     right, left = jnp.where(swap, b, a), jnp.where(swap, a, b)
     targets = xy[jnp.array([right, left])]                             # [2, 2]
-    cap_top = scene_lib.TABLE_HEIGHT + 2 * (_HOUSING_HALF[2] + _CAP_HALF[2])
+    cap_top = scene_lib.TABLE_HEIGHT + _CAP_TOP
     heights = jnp.array([cap_top + cfg["approach"], cap_top - cfg["press_depth"],
                          cap_top + cfg["approach"]])
     z = heights[jnp.clip(k, 0, 2)]
