@@ -1,0 +1,189 @@
+"""Training-step speed and memory: the full jitted update (sample from the on-device buffer, SE(3)
+augmentation, voxelisation, forward/backward, LAMB) of a model kind at a variant, per batch size and
+precision.
+
+    python -m benchmarks.train_speed                          # GPU: PerAct2 paper, batch 4 and 16, fp32 + bf16
+    python -m benchmarks.train_speed --variant tiny --steps 20  # the CPU fallback (the default off GPU)
+    python -m benchmarks.train_speed --kind peract --batch 4 --precision bfloat16 --out results.json
+
+Each (batch, precision) runs in its own subprocess, so peak memory (`device.memory_stats()`,
+'peak_bytes_in_use') is that configuration's alone and an out-of-memory batch is reported, not fatal.
+Reported per configuration: the median step time over `--steps` timed steps after `--warmup` steps
+(one update per jitted call, each call waited for), samples/s, peak device memory, the FLOPs of one
+step from XLA's cost analysis of the compiled update (`compiled.cost_analysis()['flops']`), the
+achieved FLOP/s and, on GPUs, its fraction of `--peak-tflops` (H100 SXM dense bf16 ~ 800 TFLOP/s as
+measured here; DESIGN.md). The data are synthetic demo samples with the real layout (6 cameras of
+`--image` pixels, uint8 rgb, float16 depth): the cost of a step does not depend on the pixel values.
+Targets (issue 5): <= 0.1 s per step at batch 4 in bf16 and <= 20 GB (PerAct2 paper config, H100).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from types import SimpleNamespace
+
+import numpy as np
+
+
+def synthetic_datasets(num_samples: int, image: int, seed: int = 0) -> dict:
+    """One task of `num_samples` one-keyframe episodes: cameras 2 m up looking down at the table."""
+    rng = np.random.default_rng(seed)
+    names = ["front", "overhead", "over_shoulder_left", "over_shoulder_right", "wrist_left",
+             "wrist_right"]
+    episodes = []
+    for i in range(num_samples):
+        depth = rng.uniform(1.0, 1.3, (2, 6, image, image)).astype(np.float16)
+        pos = np.tile(np.array([0.2, 0.0, 2.0], np.float32), (2, 6, 1))
+        actions = np.zeros((1, 2, 9), np.float32)
+        actions[..., :3] = rng.uniform([-0.2, -0.4, 0.8], [0.6, 0.4, 1.2], (1, 2, 3))
+        actions[..., 3] = 1.0
+        arrays = dict(rgb=rng.integers(0, 256, (2, 6, image, image, 3), dtype=np.uint8), depth=depth,
+                      camera_pos=pos, camera_mat=np.tile(np.eye(3, dtype=np.float32), (2, 6, 1, 1)),
+                      proprio=rng.uniform(-1, 1, (2, 2, 4)).astype(np.float32), actions=actions)
+        episodes.append(SimpleNamespace(arrays=arrays, instruction="benchmark instruction"))
+    manifest = {"camera": {"names": names, "height": image, "width": image, "fovy": [60.0] * 6}}
+    return {"benchmark": (episodes, manifest)}
+
+
+def _fake_cache(width: int, max_len: int):
+    from anybimanual_jax import language
+    mask = np.arange(max_len)[None] < 10
+    tokens = np.random.default_rng(0).normal(size=(1, max_len, width)).astype(np.float32) * mask[..., None]
+    return language.EmbeddingCache("benchmark", width, max_len, ("benchmark instruction",), tokens,
+                                   mask, np.zeros((1, width), np.float32))
+
+
+def _flops(compiled) -> float:
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):      # older jax: one dict per computation
+        cost = cost[0] if cost else {}
+    return float((cost or {}).get("flops", float("nan")))
+
+
+def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, warmup: int,
+            image: int, samples: int) -> dict:
+    """Compiles and times one configuration in this process -> a result dict."""
+    import jax
+    from anybimanual_jax.training import data as data_lib
+    from anybimanual_jax.training import train as train_lib
+    from experiments.configs import common
+
+    config = common.apply_overrides(common.base_config(kind, variant), [
+        f"train.batch_size={batch}", f"model.dtype={precision}", "train.updates_per_call=1",
+        f"train.num_steps={steps + warmup}", f"train.checkpoint_every={steps + warmup}"])
+    buffer = data_lib.build_buffer(synthetic_datasets(samples, image),
+                                   _fake_cache(config.model.lang_dim, config.model.lang_len))
+    mesh = train_lib.make_mesh(config.train.num_devices)
+    train_lib.check_setup(config, buffer, mesh)
+    buffer = jax.device_put(buffer, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    state = train_lib._init_fn(config, mesh, buffer)(buffer)
+    jax.block_until_ready(state)
+    fn = train_lib.update_fn(config, mesh, buffer)
+    t0 = time.perf_counter()
+    compiled = fn.lower(state, buffer).compile()
+    compile_s = time.perf_counter() - t0
+    flops = _flops(compiled)
+    times = []
+    for i in range(warmup + steps):
+        t0 = time.perf_counter()
+        state, metrics = compiled(state, buffer)
+        jax.block_until_ready((state, metrics))
+        if i >= warmup:
+            times.append(time.perf_counter() - t0)
+    loss = float(np.asarray(metrics["loss"])[-1])
+    device = jax.local_devices()[0]
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    peak = (stats or {}).get("peak_bytes_in_use")
+    step = statistics.median(times)
+    return dict(kind=kind, variant=variant, batch=batch, precision=precision, image=image,
+                devices=mesh.size, device=device.device_kind, platform=device.platform,
+                step_s=step, step_s_min=min(times), step_s_max=max(times), steps_timed=len(times),
+                samples_per_s=batch / step, peak_bytes=peak, flops_per_step=flops,
+                achieved_flops=flops / step, compile_s=compile_s, final_loss=loss,
+                params=int(sum(x.size for x in jax.tree_util.tree_leaves(state.params))))
+
+
+def _worker(args) -> None:
+    try:
+        result = run_one(args.kind, args.variant, int(args.batch), args.precision, args.steps,
+                         args.warmup, args.image, args.samples)
+    except Exception as e:  # report OOM and friends as a result, not a crash of the sweep
+        result = dict(kind=args.kind, variant=args.variant, batch=int(args.batch),
+                      precision=args.precision, error=f"{type(e).__name__}: {str(e)[:500]}")
+    print("RESULT " + json.dumps(result), flush=True)
+
+
+def _table(results, peak_tflops: float) -> str:
+    lines = ["| kind | variant | batch | precision | step (s, median) | samples/s | peak mem (GB) | "
+             "TFLOP/step | TFLOP/s | of peak | compile (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        if "error" in r:
+            lines.append(f"| {r['kind']} | {r['variant']} | {r['batch']} | {r['precision']} | "
+                         f"failed: {r['error'][:80]} | | | | | | |")
+            continue
+        peak = "n/a" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 1e9:.2f}"
+        frac = f"{100 * r['achieved_flops'] / (peak_tflops * 1e12):.1f}%" if r["platform"] == "gpu" else "n/a"
+        lines.append(f"| {r['kind']} | {r['variant']} | {r['batch']} | {r['precision']} | "
+                     f"{r['step_s']:.4f} | {r['samples_per_s']:.1f} | {peak} | "
+                     f"{r['flops_per_step'] / 1e12:.4f} | {r['achieved_flops'] / 1e12:.3f} | {frac} | "
+                     f"{r['compile_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--kind", default="peract2", help="model kind (peract, peract2, peract_lf)")
+    parser.add_argument("--variant", default=None,
+                        help="config variant (default: paper on GPU, tiny elsewhere)")
+    parser.add_argument("--batch", default="4,16", help="comma-separated global batch sizes")
+    parser.add_argument("--precision", default="float32,bfloat16", help="comma-separated model.dtype values")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps (median reported)")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed steps after compiling")
+    parser.add_argument("--image", type=int, default=None, help="camera image size (default 128; tiny 16)")
+    parser.add_argument("--samples", type=int, default=64, help="samples in the synthetic buffer")
+    parser.add_argument("--peak-tflops", type=float, default=800.0, help="device peak for the fraction")
+    parser.add_argument("--out", default=None, help="also write the results as JSON here")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.steps < 1 or args.warmup < 0:
+        parser.error("--steps must be >= 1 and --warmup >= 0")
+
+    import jax
+    if args.variant is None:
+        args.variant = "paper" if jax.default_backend() == "gpu" else "tiny"
+    if args.image is None:
+        args.image = 16 if args.variant == "tiny" else 128
+    if args.worker:
+        return _worker(args)
+
+    results = []
+    print(f"{args.kind}/{args.variant} on {jax.devices()[0].device_kind} x {jax.device_count()} "
+          f"({jax.default_backend()}), images 6 x {args.image}^2, {args.steps} timed steps")
+    for batch in [int(b) for b in args.batch.split(",")]:
+        for precision in args.precision.split(","):
+            cmd = [sys.executable, "-m", "benchmarks.train_speed", "--worker", "--kind", args.kind,
+                   "--variant", args.variant, "--batch", str(batch), "--precision", precision,
+                   "--steps", str(args.steps), "--warmup", str(args.warmup), "--image", str(args.image),
+                   "--samples", str(args.samples)]
+            proc = subprocess.run(cmd, capture_output=True, text=True,
+                                  cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            found = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+            result = json.loads(found[-1][7:]) if found else dict(
+                kind=args.kind, variant=args.variant, batch=batch, precision=precision,
+                error=f"worker exited {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}")
+            results.append(result)
+            print(json.dumps(result), flush=True)
+    print(_table(results, args.peak_tflops))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
