@@ -81,7 +81,7 @@ def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, war
     mesh = train_lib.make_mesh(config.train.num_devices)
     train_lib.check_setup(config, buffer, mesh)
     buffer = jax.device_put(buffer, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
-    state = train_lib._init_fn(config, mesh, buffer)(buffer)
+    state = train_lib.create_state(config, buffer, mesh)
     jax.block_until_ready(state)
     fn = train_lib.update_fn(config, mesh, buffer)
     t0 = time.perf_counter()
@@ -120,7 +120,7 @@ def _worker(args) -> None:
 
 def _table(results, peak_tflops: float) -> str:
     lines = ["| kind | variant | batch | precision | step (s, median) | samples/s | peak mem (GB) | "
-             "TFLOP/step | TFLOP/s | of peak | compile (s) |",
+             "GFLOP/step | TFLOP/s | of peak | compile (s) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         if "error" in r:
@@ -131,7 +131,7 @@ def _table(results, peak_tflops: float) -> str:
         frac = f"{100 * r['achieved_flops'] / (peak_tflops * 1e12):.1f}%" if r["platform"] == "gpu" else "n/a"
         lines.append(f"| {r['kind']} | {r['variant']} | {r['batch']} | {r['precision']} | "
                      f"{r['step_s']:.4f} | {r['samples_per_s']:.1f} | {peak} | "
-                     f"{r['flops_per_step'] / 1e12:.4f} | {r['achieved_flops'] / 1e12:.3f} | {frac} | "
+                     f"{r['flops_per_step'] / 1e9:.4g} | {r['achieved_flops'] / 1e12:.4g} | {frac} | "
                      f"{r['compile_s']:.1f} |")
     return "\n".join(lines)
 
@@ -150,10 +150,14 @@ def main(argv=None) -> None:
     parser.add_argument("--peak-tflops", type=float, default=800.0, help="device peak for the fraction")
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--table", default=None, help="only print the table of a results JSON file")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.warmup < 0:
         parser.error("--steps must be >= 1 and --warmup >= 0")
 
+    if args.table:
+        with open(args.table) as f:
+            return print(_table(json.load(f), args.peak_tflops))
     import jax
     if args.variant is None:
         args.variant = "paper" if jax.default_backend() == "gpu" else "tiny"

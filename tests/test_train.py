@@ -389,3 +389,16 @@ def test_frozen_prefix_must_match():
     abstract = jax.eval_shape(lambda b: train_lib.init_state(config, b), train_lib._dummy_buffer(config))
     with pytest.raises(ValueError, match=r"optim.frozen: 'nothing/' matches no parameter \(top-level modules: \["):
         train_lib.check_frozen(config, abstract.params)
+
+
+def test_bf16_update_keeps_float32_params():
+    """Mixed precision: model.dtype=bfloat16 computes in bf16; params, optimizer state and the loss
+    stay float32 (checked on the traced update, no compile)."""
+    config = common.apply_overrides(common.load_config(P2_CONFIG + ":tiny"), ["model.dtype=bfloat16"])
+    buf = train_lib._dummy_buffer(config)
+    state = jax.eval_shape(lambda b: train_lib.init_state(config, b), buf)
+    new, metrics = jax.eval_shape(lambda s, b: train_lib.train_steps(s, b, config), state, buf)
+    for tree in (state.params, new.params, new.opt_state):
+        assert {x.dtype for x in jax.tree_util.tree_leaves(tree) if x.ndim} == {jnp.dtype(jnp.float32)}
+    assert metrics["loss"].shape == (config.train.updates_per_call,)
+    assert metrics["loss"].dtype == jnp.float32

@@ -659,6 +659,15 @@ def _init_fn(config: ExperimentConfig, mesh: Mesh, buffer: DemoBuffer):
     return _INIT_FNS[key]
 
 
+def create_state(config: ExperimentConfig, buffer: DemoBuffer, mesh: Optional[Mesh] = None,
+                 params=None) -> TrainState:
+    """A fresh `TrainState` (jitted init, replicated over `mesh`; default: `train.num_devices`)."""
+    mesh = make_mesh(config.train.num_devices) if mesh is None else mesh
+    if params is not None:
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), params)
+    return _init_fn(config, mesh, buffer)(buffer, params)
+
+
 def make_mesh(num_devices: int = 0) -> Mesh:
     """A 1-D 'data' mesh over the first `num_devices` local devices (0 = all)."""
     devices = jax.local_devices()
@@ -881,9 +890,7 @@ def train(config: ExperimentConfig, buffer: DemoBuffer, out_dir: str, *, resume:
         save_config(config, out_dir)
         writer = MetricsWriter(out_dir, start, log_fn)
         if state is None:
-            params = None if init_params is None else jax.tree_util.tree_map(
-                lambda x: jnp.asarray(x, jnp.float32), init_params)
-            state = _init_fn(config, mesh, buffer)(buffer, params)
+            state = create_state(config, buffer, mesh, init_params)
         update = update_fn(config, mesh, buffer)
         if log_fn is not None:
             log_fn(f"{config.kind}/{config.variant}: {peract.param_count(state.params):,} params, "
