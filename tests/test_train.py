@@ -291,7 +291,7 @@ def fake_data_dir(tmp_path):
 @pytest.mark.parametrize("override, match", [
     ("--config.train.batchsize=8", r"unknown config key 'train.batchsize'; allowed keys of train: "
                                    r"\['batch_size', 'checkpoint_every'"),
-    ("--config.optimizer.lr=1", r"unknown config key 'optimizer'; allowed keys of the config: \['arm'"),
+    ("--config.optimizer.lr=1", r"unknown config key 'optimizer'; allowed keys of the config: \['anybimanual', 'arm'"),
     ("--config.train.batch_size=four", "train.batch_size must be an int, got 'four'"),
     ("--config.model.dtype=fp8", r"model.dtype must be one of \('float32', 'bfloat16', 'float16'\)"),
     ("--config.kind=peract3", r"kind must be one of \('peract', 'peract2', 'peract_lf'"),

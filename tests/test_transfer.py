@@ -172,6 +172,40 @@ def test_peract2_backbone_mapping(cfg, unimanual):
     assert {v for p, v in labels.items() if p[:2] == ("backbone", "joint")} == {"new"}
 
 
+def test_peract2_from_unimanual(cfg, unimanual):
+    """"PerAct2 + pretraining": a PerActConfig target maps a PerAct onto PerAct2 (shared encoder
+    cross-attention <- the PerAct one; per-arm stacks, decoders and heads <- PerAct's; joint new)."""
+    from anybimanual_jax.models import peract2
+    _, uni = unimanual
+    pc = cfg.peract
+    template = peract.abstract_params(peract2.PerAct2(pc), config_lib.observation_spec(pc, 1, num_arms=2))
+    for expand in ("duplicate", "zero"):
+        params = transfer.load_unimanual(uni, template, pc, expand=expand)
+        assert set(params) == set(template)
+        np.testing.assert_array_equal(params["cross_attn"]["to_kv"]["kernel"],
+                                      uni["perceiver"]["cross_attn"]["to_kv"]["kernel"])
+        np.testing.assert_array_equal(params["latents"], uni["perceiver"]["latents"])
+        np.testing.assert_array_equal(params["pos_encoding"], uni["pos_encoding"])
+        for arm in ("right", "left"):
+            np.testing.assert_array_equal(params[f"{arm}_latents"]["cross_ff"]["proj_in"]["kernel"],
+                                          uni["perceiver"]["cross_ff"]["proj_in"]["kernel"])
+            np.testing.assert_array_equal(params[f"{arm}_decoder_attn"]["to_q"]["kernel"],
+                                          uni["decoder_attn"]["to_q"]["kernel"])
+            np.testing.assert_array_equal(params[f"{arm}_heads"]["dense0"]["kernel"],
+                                          uni["heads"]["dense0"]["kernel"])
+        prop = np.asarray(uni["encoder"]["proprio"]["kernel"])
+        second = prop if expand == "duplicate" else np.zeros_like(prop)
+        np.testing.assert_array_equal(params["encoder"]["proprio"]["kernel"], np.concatenate([prop, second]))
+        assert isinstance(params["joint"]["attn"]["to_q"]["kernel"], jax.ShapeDtypeStruct)   # new
+    labels = _flat(transfer.transfer_labels(template, pc))
+    assert {p[0] for p, v in labels.items() if v == "new"} == {"joint"}
+    assert [p for p, v in labels.items() if v == "expanded"] == [("encoder", "proprio", "kernel")]
+    other = config_lib.PerActConfig.tiny(final_dim=16)
+    big = peract.abstract_params(peract2.PerAct2(other), config_lib.observation_spec(other, 1, num_arms=2))
+    with pytest.raises(ValueError, match=r"unimanual checkpoint parameter \S+ has shape .*PerActConfig"):
+        transfer.load_unimanual(uni, big, other)
+
+
 @pytest.mark.parametrize("other, path, shapes", [
     (dict(voxel_size=20), "pos_encoding", r"\(202, 16\).*\(218, 16\)"),     # other V: 125 tokens
     (dict(stem_dim=16), "encoder/patchify/bias", r"\(16,\).*\(8,\)"),      # other width

@@ -9,7 +9,10 @@ stored (gripper_open / ignore_collisions rounded to 0/1).
 
 `build_buffer` stacks every sample of every task on the device (`DemoBuffer`), keeps only the configured
 cameras, and attaches a table of the instructions' token embeddings looked up by text in a
-`language.EmbeddingCache` (a text the cache lacks is an error naming it).
+`language.EmbeddingCache` (a text the cache lacks is an error naming it). With `skill_texts` (AnyBimanual:
+the first K of `language.SKILL_TEXTS`) it also holds the skill bank, the K primitives' token embeddings
+looked up in the same cache, once, on device; every `Batch` then carries it (`Batch.skill_bank`, the
+same [K, L, D] / [K, L] arrays, not per sample), so models take it as an input and nothing is re-encoded.
 
 In the jitted step (`sample_indices`, `make_batch`): draw task ids uniformly, then a sample uniformly
 within each task; gather; depth -> world points per camera (`geometry.depth_to_points`, valid =
@@ -34,6 +37,7 @@ import numpy as np
 
 from anybimanual_jax import geometry
 from anybimanual_jax.models import config as config_lib
+from anybimanual_jax.models import skill_manager as skill_lib
 from anybimanual_jax.training import augment as augment_lib
 
 CAMERA_NAMES = ("front", "overhead", "over_shoulder_left", "over_shoulder_right", "wrist_left",
@@ -90,6 +94,7 @@ class DemoBuffer:
       episode int32 [N] (episode number within its task); keyframe int32 [N];
       lang_tokens float32 [M, L, D], lang_mask bool [M, L] (one row per instruction);
       task_start, task_count int32 [num_tasks]: samples of task i are task_start[i] + 0..task_count[i]-1.
+      skill_tokens float32 [K, L, D], skill_mask bool [K, L]: the skill bank (None without one).
     Static: camera names and fovy (degrees), task names, instructions (texts of the M rows).
     """
     rgb: jax.Array
@@ -106,6 +111,8 @@ class DemoBuffer:
     lang_mask: jax.Array
     task_start: jax.Array
     task_count: jax.Array
+    skill_tokens: Optional[jax.Array] = None
+    skill_mask: Optional[jax.Array] = None
     cameras: tuple[str, ...] = flax.struct.field(pytree_node=False, default=())
     fovy: tuple[float, ...] = flax.struct.field(pytree_node=False, default=())
     tasks: tuple[str, ...] = flax.struct.field(pytree_node=False, default=())
@@ -116,6 +123,18 @@ class DemoBuffer:
         return int(self.action.shape[0])
 
     @property
+    def num_skills(self) -> int:
+        """K, primitives of the skill bank (0 without one)."""
+        return 0 if self.skill_tokens is None else int(self.skill_tokens.shape[0])
+
+    @property
+    def skill_bank(self) -> Optional[skill_lib.SkillBank]:
+        """(tokens [K, L, D], mask [K, L]) or None."""
+        if self.skill_tokens is None:
+            return None
+        return skill_lib.SkillBank(self.skill_tokens, self.skill_mask)
+
+    @property
     def image_size(self) -> tuple[int, int]:
         return tuple(self.depth.shape[-2:])
 
@@ -123,7 +142,7 @@ class DemoBuffer:
         counts = np.asarray(jax.device_get(self.task_count)).tolist()
         return {"samples": self.num_samples, "tasks": dict(zip(self.tasks, counts)),
                 "cameras": list(self.cameras), "image_size": list(self.image_size),
-                "instructions": len(self.instructions),
+                "instructions": len(self.instructions), "skills": self.num_skills,
                 "bytes": int(sum(x.nbytes for x in jax.tree_util.tree_leaves(self)))}
 
 
@@ -133,6 +152,7 @@ class Batch(NamedTuple):
     action: config_lib.Action       # [2, B, ...]
     task_id: jax.Array              # [B] int32
     index: jax.Array                # [B] int32 buffer rows
+    skill_bank: Optional[skill_lib.SkillBank] = None   # the buffer's bank (not per sample)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -155,7 +175,8 @@ def _camera_selection(manifest: dict, cameras: Sequence[str], where: str):
 
 def build_buffer(datasets: Mapping[str, tuple[Sequence[Any], dict]], lang_cache,
                  cameras: Sequence[str] = CAMERA_NAMES, max_episodes: int = 0,
-                 device: Optional[Any] = None) -> DemoBuffer:
+                 device: Optional[Any] = None,
+                 skill_texts: Optional[Sequence[str]] = None) -> DemoBuffer:
     """Stacks the demos of several tasks into one `DemoBuffer` on device.
 
     Args:
@@ -166,10 +187,12 @@ def build_buffer(datasets: Mapping[str, tuple[Sequence[Any], dict]], lang_cache,
       cameras: the camera names to keep, in this order.
       max_episodes: episodes per task (0 = all).
       device: a `jax.Device` or `jax.sharding.Sharding` for the arrays (default: jax's default).
+      skill_texts: texts of the skill primitives (e.g. `language.SKILL_TEXTS[:K]`), looked up in
+        `lang_cache` as the skill bank; None = no skill bank.
 
     Raises:
       ValueError on an empty task, mismatching camera setups or malformed arrays; the language cache's
-      `MissingTextError` (a KeyError) naming any instruction it lacks.
+      `MissingTextError` (a KeyError) naming any instruction or skill text it lacks.
     """
     if not datasets:
         raise ValueError("build_buffer: no tasks given")
@@ -226,6 +249,12 @@ def build_buffer(datasets: Mapping[str, tuple[Sequence[Any], dict]], lang_cache,
         episode=np.concatenate(rows["episode"]), keyframe=np.concatenate(rows["keyframe"]),
         lang_tokens=np.asarray(tokens, np.float32), lang_mask=np.asarray(mask, bool),
         task_start=starts, task_count=counts)
+    if skill_texts is not None:
+        if isinstance(skill_texts, str) or not len(skill_texts):
+            raise ValueError(f"build_buffer: skill_texts must be a non-empty list of texts, got {skill_texts!r}")
+        skill_tokens, skill_mask, _ = lang_cache.lookup(list(skill_texts))
+        host.update(skill_tokens=np.asarray(skill_tokens, np.float32),
+                    skill_mask=np.asarray(skill_mask, bool))
     host = jax.device_put(host, device)
     return DemoBuffer(**host, cameras=cameras, fovy=fovy, tasks=tuple(datasets),
                       instructions=instructions)
@@ -302,7 +331,7 @@ def make_batch(buffer: DemoBuffer, indices, rng, *, voxel_size: int, num_rotatio
     obs = config_lib.Observation(voxels=voxels, proprio=proprio,
                                  lang_tokens=jnp.take(buffer.lang_tokens, lang, axis=0),
                                  lang_mask=jnp.take(buffer.lang_mask, lang, axis=0))
-    return Batch(obs, targets, take(buffer.task_id), indices.astype(jnp.int32))
+    return Batch(obs, targets, take(buffer.task_id), indices.astype(jnp.int32), buffer.skill_bank)
 
 
 def batch_spec(buffer: DemoBuffer, batch_size: int, *, voxel_size: int, num_rotation_bins: int,
@@ -322,4 +351,7 @@ def check_buffer(buffer: DemoBuffer, data_config: DataConfig, lang_dim: int, lan
                          f"{data_config.cameras}; rebuild the buffer with the config's cameras")
     if buffer.lang_tokens.shape[1:] != (lang_len, lang_dim):
         raise ValueError(f"buffer language tokens are {tuple(buffer.lang_tokens.shape[1:])} (len, width) "
+                         f"but the model expects model.lang_len={lang_len}, model.lang_dim={lang_dim}")
+    if buffer.skill_tokens is not None and buffer.skill_tokens.shape[1:] != (lang_len, lang_dim):
+        raise ValueError(f"buffer skill bank tokens are {tuple(buffer.skill_tokens.shape[1:])} (len, width) "
                          f"but the model expects model.lang_len={lang_len}, model.lang_dim={lang_dim}")

@@ -23,8 +23,17 @@ the first non-finite loss term, before anything of that state is saved.
 
 Model kinds (`MODEL_KINDS`, `register_model_kind`): how to build a module from the config, which
 inputs/targets it takes from a `Batch` and how to read its output (`ModelKind`). Built in: 'peract'
-(unimanual: trains the arm `config.arm`, seeing that arm's proprio and targets), 'peract2' and
-'peract_lf' (the follower gets the ground-truth leader action). A kind whose apply returns
+(unimanual: trains the arm `config.arm`, seeing that arm's proprio and targets), 'peract2',
+'peract_lf' (the follower gets the ground-truth leader action) and 'anybimanual' (the model config
+from `model` + `anybimanual` + the loss weights, `anybimanual_config`; its skill bank comes from the
+buffer, `skill_texts(config)`, through `Batch.skill_bank`; L_skill and L_voxel are the extra terms
+'skill' / 'voxel', logged unweighted as 'skill_loss' / 'voxel_loss' beside 'skill_entropy',
+'aux_loss' and, with the aligner, 'mask_mean' / 'mask_cosine').
+
+Transfer (`init_from`, kinds TRANSFER_KINDS = 'anybimanual' and 'peract2'): a run that starts with
+`config.init_from` = a unimanual PerAct run directory loads its latest checkpoint and maps it onto the
+model (`transferred_params`, training/transfer.py; checked before compiling), writes the per-parameter
+report `transfer.json`, and freezes per `transfer.freeze` (the kind's optimizer hook). A kind whose apply returns
 `(QOutputs, aux)` maps aux scalars to extra loss terms by name; each name must be a field of
 `LossConfig` (its weight), e.g. AnyBimanual: `outputs=lambda raw, cfg: (raw[0], {'skill':
 raw[1]['skill_loss'], 'voxel': raw[1]['voxel_loss']})`.
@@ -36,7 +45,6 @@ import functools
 import json
 import math
 import os
-import tempfile
 import time
 import typing
 from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
@@ -51,12 +59,16 @@ import optax
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from anybimanual_jax import fileio
+from anybimanual_jax import language
+from anybimanual_jax.models import anybimanual as anybimanual_lib
 from anybimanual_jax.models import config as config_lib
 from anybimanual_jax.models import peract
 from anybimanual_jax.models import peract2
 from anybimanual_jax.training import augment as augment_lib
 from anybimanual_jax.training import data as data_lib
 from anybimanual_jax.training import losses
+from anybimanual_jax.training import transfer as transfer_lib
 
 PerActConfig = config_lib.PerActConfig
 AugmentConfig = augment_lib.AugmentConfig
@@ -65,16 +77,22 @@ Batch = data_lib.Batch
 DemoBuffer = data_lib.DemoBuffer
 
 CONFIG_FILE = "config.json"
+TRANSFER_FILE = "transfer.json"
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
 RNG_IMPLS = ("threefry2x32", "rbg", "unsafe_rbg")
 VARIANTS = ("tiny", "small", "paper")
 HEADS = ("translation", "rotation", "gripper", "collision")
 # Fields that may change when a run is resumed (they do not change the computation of a step).
+# (init_from: the initial parameters only matter when a run starts.)
 RESUMABLE_FIELDS = ("train.num_steps", "train.log_every", "train.checkpoint_every",
-                    "train.keep_checkpoints")
+                    "train.keep_checkpoints", "init_from")
 # Model fields that only choose how a model executes, not its parameters (ignored by load_checkpoint).
 EXECUTION_FIELDS = ("model.dtype", "model.attention_impl")
+# Model fields that only act in training (dropout); a transfer source may differ in them.
+TRAINING_ONLY_FIELDS = ("model.dropout", "model.decoder_dropout", "model.dropout_on_attention_probs")
+# Kinds whose parameters `--init-from` can initialise from a unimanual PerAct run (transfer.py).
+TRANSFER_KINDS = ("anybimanual", "peract2")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -115,6 +133,56 @@ class LossConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class AnyBimanualOptions:
+    """AnyBimanual's switches and sizes (kind 'anybimanual' only; ignored by the other kinds).
+
+    The fields of `models.anybimanual.AnyBimanualConfig` except `peract` (= the experiment's `model`)
+    and the two loss weights (= `loss.skill`, `loss.voxel`): `anybimanual_config(config)` builds the
+    model config from the three. See AnyBimanualConfig for the meaning of each field; the ablation rows
+    are `use_skill_manager` x `use_visual_aligner`, the official code's variant is
+    `anybimanual.OFFICIAL` (backbone='peract2', fixed primitives, no compensation, official losses).
+    `num_skills` (K) <= 18: the skill bank is the first K templates of `language.SKILL_TEXTS`.
+    """
+    backbone: str = "peract"
+    num_skills: int = 18
+    skill_depth: int = 12
+    skill_heads: int = 4
+    skill_width: int = 128
+    skill_dropout: float = 0.1
+    pool: int = 16
+    shared_skill_manager: bool = True
+    primitives: str = "fixed"
+    compensation: bool = True
+    weights: str = "softmax"
+    skill_loss: str = "official"
+    lambda_eps: float = 1e-2
+    voxel_loss_scaling: str = "paper"
+    voxel_loss_input: str = "masks"
+    aligner_hidden: Optional[int] = None
+    use_skill_manager: bool = True
+    use_visual_aligner: bool = True
+
+
+# AnyBimanualConfig fields that the experiment config holds elsewhere (model, loss.skill, loss.voxel).
+_ANYBIMANUAL_ELSEWHERE = ("peract", "lambda_skill", "lambda_voxel")
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferConfig:
+    """How `init_from` (a unimanual PerAct run) initialises a kind of TRANSFER_KINDS (transfer.py).
+
+    Attributes:
+      expand: 'duplicate' (the official code: widened input weights repeat the unimanual ones) or
+        'zero' (the new inputs start with no effect).
+      freeze: 'none' (train everything), 'loaded' (the copied and the expanded parameters get no
+        updates, as the official code) or 'copied' (only the unchanged copies are frozen). Needs
+        `init_from`.
+    """
+    expand: str = "duplicate"
+    freeze: str = "none"
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Loop settings.
 
@@ -146,22 +214,29 @@ class ExperimentConfig:
     """Everything a training run depends on (`experiments/configs/*.py` build these).
 
     Attributes:
-      kind: the model kind, a key of MODEL_KINDS ('peract', 'peract2', 'peract_lf', ...).
+      kind: the model kind, a key of MODEL_KINDS ('peract', 'peract2', 'peract_lf', 'anybimanual').
       variant: the size variant it was made from ('tiny', 'small', 'paper'; informational).
       arm: the arm a unimanual kind ('peract') is trained on: 'right' or 'left'.
-      model: the Q-network config (`model.dtype` bfloat16 = mixed precision; params stay float32).
-      data, augment, optim, loss, train: see DataConfig, AugmentConfig, OptimConfig, LossConfig,
-        TrainConfig.
+      model: the Q-network config (`model.dtype` bfloat16 = mixed precision; params stay float32);
+        for 'anybimanual' the backbone's (= the unimanual checkpoint's) config.
+      anybimanual: AnyBimanual's modules and switches (kind 'anybimanual'; `AnyBimanualOptions`).
+      init_from: a unimanual PerAct run directory whose parameters initialise the model when a run
+        starts (kinds TRANSFER_KINDS; '' = the seed's initialisation); see `transfer`.
+      data, augment, optim, loss, train, transfer: see DataConfig, AugmentConfig, OptimConfig,
+        LossConfig, TrainConfig, TransferConfig.
     """
     kind: str = "peract2"
     variant: str = "paper"
     arm: str = "right"
     model: PerActConfig = dataclasses.field(default_factory=PerActConfig)
+    anybimanual: AnyBimanualOptions = dataclasses.field(default_factory=AnyBimanualOptions)
+    init_from: str = ""
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    transfer: TransferConfig = dataclasses.field(default_factory=TransferConfig)
 
     def __post_init__(self):
         validate(self)
@@ -192,8 +267,9 @@ def validate(config: ExperimentConfig) -> None:
         raise ValueError(f"variant must be one of {VARIANTS}, got {config.variant!r}")
     if config.arm not in config_lib.ARM_NAMES:
         raise ValueError(f"arm must be one of {config_lib.ARM_NAMES}, got {config.arm!r}")
-    for name, cls in (("model", PerActConfig), ("data", DataConfig), ("augment", AugmentConfig),
-                      ("optim", OptimConfig), ("loss", LossConfig), ("train", TrainConfig)):
+    for name, cls in (("model", PerActConfig), ("anybimanual", AnyBimanualOptions),
+                      ("data", DataConfig), ("augment", AugmentConfig), ("optim", OptimConfig),
+                      ("loss", LossConfig), ("train", TrainConfig), ("transfer", TransferConfig)):
         if not isinstance(getattr(config, name), cls):
             raise ValueError(f"{name} must be a {cls.__name__}, got {type(getattr(config, name))}")
     if config.kind == "peract2" and config.model.num_latents % 2:
@@ -219,6 +295,44 @@ def validate(config: ExperimentConfig) -> None:
         if getattr(t, name) % t.updates_per_call:
             raise ValueError(f"train.{name} ({getattr(t, name)}) must be a multiple of "
                              f"train.updates_per_call ({t.updates_per_call})")
+    if config.kind == "anybimanual":
+        anybimanual_config(config)          # validates the options against the backbone
+        if config.anybimanual.num_skills > language.NUM_SKILLS:
+            raise ValueError(f"anybimanual.num_skills must be <= {language.NUM_SKILLS} (the skill bank "
+                             f"is the first K unimanual task templates), got {config.anybimanual.num_skills}")
+    _validate_transfer(config)
+
+
+def _validate_transfer(config: ExperimentConfig) -> None:
+    tr = config.transfer
+    if tr.expand not in transfer_lib._EXPAND:
+        raise ValueError(f"transfer.expand must be one of {transfer_lib._EXPAND}, got {tr.expand!r}")
+    if tr.freeze not in transfer_lib._FREEZE:
+        raise ValueError(f"transfer.freeze must be one of {transfer_lib._FREEZE}, got {tr.freeze!r}")
+    if not isinstance(config.init_from, str):
+        raise ValueError(f"init_from must be a run directory (a string), got {config.init_from!r}")
+    if config.init_from and config.kind not in TRANSFER_KINDS:
+        raise ValueError(f"init_from (--init-from) initialises kinds {TRANSFER_KINDS} from a unimanual "
+                         f"PerAct run; kind {config.kind!r} cannot use it")
+    if tr.freeze != "none" and not config.init_from:
+        raise ValueError(f"transfer.freeze={tr.freeze!r} freezes transferred weights: it needs init_from "
+                         "(--init-from RUN_DIR)")
+    if tr.freeze != "none" and config.optim.frozen:
+        raise ValueError("use either transfer.freeze or optim.frozen, not both (got transfer.freeze="
+                         f"{tr.freeze!r}, optim.frozen={config.optim.frozen})")
+
+
+def anybimanual_config(config: ExperimentConfig) -> anybimanual_lib.AnyBimanualConfig:
+    """The model config of kind 'anybimanual': `model` as the backbone, `anybimanual.*`, and the loss
+    weights `loss.skill` / `loss.voxel` as lambda_skill / lambda_voxel (so the model's aux['aux_loss']
+    is the term the training loss adds). Raises ValueError naming the `anybimanual.` field."""
+    options = {f.name: getattr(config.anybimanual, f.name)
+               for f in dataclasses.fields(AnyBimanualOptions)}
+    try:
+        return anybimanual_lib.AnyBimanualConfig(peract=config.model, lambda_skill=config.loss.skill,
+                                                 lambda_voxel=config.loss.voxel, **options)
+    except ValueError as e:
+        raise ValueError(str(e).replace("AnyBimanualConfig.", "anybimanual.")) from None
 
 
 # ---- config <-> plain dicts (JSON) ----------------------------------------------------------------
@@ -334,7 +448,7 @@ def config_diff(a: ExperimentConfig, b: ExperimentConfig, ignore: Sequence[str] 
 
 def save_config(config: ExperimentConfig, out_dir: str) -> str:
     path = os.path.join(out_dir, CONFIG_FILE)
-    _atomic_write_text(path, json.dumps(config_to_dict(config), indent=1) + "\n")
+    fileio.atomic_write_text(path, json.dumps(config_to_dict(config), indent=1) + "\n")
     return path
 
 
@@ -351,22 +465,6 @@ def read_config(out_dir: str) -> ExperimentConfig:
         return config_from_dict(raw)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from e
-
-
-def _atomic_write_text(path: str, text: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=directory)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -386,6 +484,10 @@ class ModelKind:
       bimanual: whether the outputs/targets have the leading arm axis.
       optimizer: optional (optax transformation, config) -> transformation, applied to the configured
         optimizer (e.g. a kind-specific freezing of transferred weights with optax.multi_transform).
+      metrics: optional (raw apply output, config) -> {name: scalar} logged with the losses but not
+        added to them (e.g. AnyBimanual's skill-weight entropy).
+      num_skills: optional config -> K: the kind needs a buffer with a skill bank of K primitives
+        (`data.build_buffer(..., skill_texts=language.SKILL_TEXTS[:K])`); `Batch.skill_bank` holds it.
     """
     build: Callable[[ExperimentConfig], nn.Module]
     inputs: Callable[[Batch, ExperimentConfig], tuple]
@@ -393,6 +495,8 @@ class ModelKind:
     bimanual: bool = True
     optimizer: Optional[Callable[[optax.GradientTransformation, ExperimentConfig],
                                  optax.GradientTransformation]] = None
+    metrics: Optional[Callable[[Any, ExperimentConfig], dict]] = None
+    num_skills: Optional[Callable[[ExperimentConfig], int]] = None
 
 
 MODEL_KINDS: dict[str, ModelKind] = {}
@@ -418,12 +522,49 @@ def _lf_inputs(batch: Batch, config: ExperimentConfig):
     return (batch.obs, peract.select_arm(batch.action, config_lib.RIGHT)), batch.action
 
 
+def transfer_target(config: ExperimentConfig):
+    """What transfer.py maps a unimanual PerAct onto for this kind: an AnyBimanualConfig
+    ('anybimanual') or the PerActConfig of a PerAct2 ('peract2')."""
+    if config.kind == "anybimanual":
+        return anybimanual_config(config)
+    if config.kind == "peract2":
+        return config.model
+    raise ValueError(f"kind {config.kind!r} has no transfer from a unimanual PerAct (kinds: {TRANSFER_KINDS})")
+
+
+def _transfer_freezing(tx: optax.GradientTransformation, config: ExperimentConfig):
+    """`transfer.freeze` applied to the optimizer (zero updates for the frozen transferred leaves)."""
+    if config.transfer.freeze == "none":
+        return tx
+    return transfer_lib.freeze_optimizer(tx, None, transfer_target(config), config.transfer.freeze)
+
+
+def _anybimanual_inputs(batch: Batch, config: ExperimentConfig):
+    return (batch.obs, batch.skill_bank), batch.action
+
+
+def _anybimanual_metrics(raw, config: ExperimentConfig) -> dict:
+    aux = raw[1]
+    out = {"skill_entropy": jnp.mean(aux["entropy"]), "aux_loss": aux["aux_loss"]}
+    if config.anybimanual.use_visual_aligner:
+        out["mask_mean"] = jnp.mean(aux["mask_stats"]["mean"])
+        out["mask_cosine"] = aux["mask_stats"]["cosine"]
+    return {k: jnp.asarray(v, jnp.float32) for k, v in out.items()}
+
+
 register_model_kind("peract", ModelKind(build=lambda c: peract.PerAct(c.model),
                                         inputs=_peract_inputs, bimanual=False))
 register_model_kind("peract2", ModelKind(build=lambda c: peract2.PerAct2(c.model),
-                                         inputs=lambda b, c: ((b.obs,), b.action)))
+                                         inputs=lambda b, c: ((b.obs,), b.action),
+                                         optimizer=_transfer_freezing))
 register_model_kind("peract_lf", ModelKind(build=lambda c: peract2.PerActLF(c.model),
                                            inputs=_lf_inputs))
+register_model_kind("anybimanual", ModelKind(
+    build=lambda c: anybimanual_lib.AnyBimanual(anybimanual_config(c)),
+    inputs=_anybimanual_inputs,
+    outputs=lambda raw, c: (raw[0], {"skill": raw[1]["skill_loss"], "voxel": raw[1]["voxel_loss"]}),
+    optimizer=_transfer_freezing, metrics=_anybimanual_metrics,
+    num_skills=lambda c: c.anybimanual.num_skills))
 
 
 def build_model(config: ExperimentConfig) -> nn.Module:
@@ -508,6 +649,7 @@ def init_state(config: ExperimentConfig, buffer: DemoBuffer, params=None) -> Tra
     spec = data_lib.batch_spec(buffer, config.train.batch_size, augment_config=config.augment,
                                **_batch_kwargs(config))
     batch = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), spec)
+    batch = batch._replace(skill_bank=buffer.skill_bank)   # (learnable primitives start from it)
     args, _ = kind.inputs(batch, config)
     k_init, k_steps = jax.random.split(base_key(config))
     k_params, k_dropout = jax.random.split(k_init)
@@ -526,6 +668,7 @@ def compute_loss(params, batch: Batch, rng, config: ExperimentConfig, train: boo
     rngs = {"dropout": rng} if train else {}
     raw = module.apply({"params": params}, *args, deterministic=not train, rngs=rngs)
     q, extra = kind.outputs(raw, config)
+    logged = {} if kind.metrics is None else kind.metrics(raw, config)
     w = config.loss
     weights = losses.LossWeights(w.translation, w.rotation, w.gripper, w.collision)
     if kind.bimanual:
@@ -543,6 +686,7 @@ def compute_loss(params, batch: Batch, rng, config: ExperimentConfig, train: boo
         metrics[f"{name}_loss"] = jnp.asarray(value, jnp.float32)
         total = total + getattr(w, name) * metrics[f"{name}_loss"]
     metrics["loss"] = total
+    metrics.update(logged)
     return total, metrics
 
 
@@ -571,7 +715,7 @@ def _constrain_batch(batch: Batch, mesh: Optional[Mesh]) -> Batch:
     data, arm = NamedSharding(mesh, P("data")), NamedSharding(mesh, P(None, "data"))
     wsc = jax.lax.with_sharding_constraint
     return Batch(wsc(batch.obs, data), wsc(batch.action, arm), wsc(batch.task_id, data),
-                 wsc(batch.index, data))
+                 wsc(batch.index, data), batch.skill_bank)
 
 
 def sample_batch(buffer: DemoBuffer, rng, config: ExperimentConfig, mesh: Optional[Mesh] = None,
@@ -617,11 +761,15 @@ def train_steps(state: TrainState, buffer: DemoBuffer, config: ExperimentConfig,
 
 # ---- compiled functions, shared per (config, mesh, buffer layout) ---------------------------------
 def compile_key(config: ExperimentConfig) -> ExperimentConfig:
-    """The config with the fields that do not change the compiled update reset (RESUMABLE_FIELDS)."""
+    """The config with the fields that do not change the compiled update reset (RESUMABLE_FIELDS and
+    data.tasks / data.max_episodes, which only select what goes into the buffer; init_from only to
+    whether it is set, which the validation of transfer.freeze reads)."""
     t = config.train
     return config.replace(train=dataclasses.replace(t, num_steps=t.updates_per_call, log_every=1,
                                                     checkpoint_every=t.updates_per_call,
-                                                    keep_checkpoints=1))
+                                                    keep_checkpoints=1),
+                          data=dataclasses.replace(config.data, tasks=(), max_episodes=0),
+                          init_from="<set>" if config.init_from else "")
 
 
 def _buffer_signature(buffer: DemoBuffer):
@@ -734,7 +882,10 @@ def _dummy_buffer(config: ExperimentConfig) -> DemoBuffer:
     """A `DemoBuffer` of ShapeDtypeStructs (1 sample, 1 instruction, 8x8 images) for shape inference."""
     c, s = len(config.data.cameras), jax.ShapeDtypeStruct
     m = config.model
-    return DemoBuffer(
+    k = _num_skills(config)
+    skills = {} if not k else dict(skill_tokens=s((k, m.lang_len, m.lang_dim), jnp.float32),
+                                   skill_mask=s((k, m.lang_len), jnp.bool_))
+    return DemoBuffer(**skills,
         rgb=s((1, c, 8, 8, 3), jnp.uint8), depth=s((1, c, 8, 8), jnp.float16),
         camera_pos=s((1, c, 3), jnp.float32), camera_mat=s((1, c, 3, 3), jnp.float32),
         proprio=s((1, 2, 4), jnp.float32), action=s((1, 2, 9), jnp.float32),
@@ -762,7 +913,8 @@ def load_checkpoint(out_dir: str, config: Optional[ExperimentConfig] = None,
     stored = read_config(out_dir)
     if config is not None:
         structural = [d for d in config_diff(stored, config, ignore=EXECUTION_FIELDS)
-                      if d[0] in ("kind", "arm") or d[0].startswith("model.")]
+                      if d[0] in ("kind", "arm") or d[0].startswith("model.")
+                      or (stored.kind == "anybimanual" and d[0].startswith("anybimanual."))]
         if structural:
             name, have, want = structural[0]
             raise ValueError(f"{out_dir}: the checkpoint's config has {name}={have!r} but the given "
@@ -781,6 +933,67 @@ def load_checkpoint(out_dir: str, config: Optional[ExperimentConfig] = None,
     return config, state.params
 
 
+def transferred_params(config: ExperimentConfig, buffer: DemoBuffer, run_dir: str,
+                       mesh: Optional[Mesh] = None):
+    """The initial parameters of `config`'s model with the unimanual PerAct of `run_dir` transferred
+    in (transfer.py: copied / expanded with `transfer.expand`; new modules from the seed's init):
+    -> (params, labels) with labels a tree of 'copied' | 'expanded' | 'new'.
+
+    Everything is checked before anything is compiled: the kind (one of TRANSFER_KINDS), that
+    `run_dir` is a training run of kind 'peract', that its `model` config equals this config's except
+    EXECUTION_FIELDS and TRAINING_ONLY_FIELDS (ValueError naming the first differing field), and
+    every parameter's shape against the transfer plan (naming the first mismatching parameter).
+    """
+    check_init_source(config, run_dir)
+    where = f"--init-from {run_dir}"
+    _, source_params = load_checkpoint(run_dir)
+    mesh = make_mesh(config.train.num_devices) if mesh is None else mesh
+    target = transfer_target(config)
+    abstract = _abstract_state(config, buffer, mesh).params
+    try:
+        transfer_lib.plan(source_params, abstract, target)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+    fresh = create_state(config, buffer, mesh).params
+    params = transfer_lib.load_unimanual(source_params, fresh, target, expand=config.transfer.expand)
+    return params, transfer_lib.transfer_labels(abstract, target)
+
+
+def check_init_source(config: ExperimentConfig, run_dir: str) -> ExperimentConfig:
+    """Checks that `run_dir` is a unimanual PerAct run that `config` can be initialised from (kind,
+    model sizes, a checkpoint exists); returns its config. Reads config.json and the checkpoint
+    list only (cheap; nothing is loaded or compiled)."""
+    if config.kind not in TRANSFER_KINDS:
+        raise ValueError(f"--init-from: kind {config.kind!r} cannot be initialised from a unimanual "
+                         f"PerAct run (kinds: {TRANSFER_KINDS})")
+    where = f"--init-from {run_dir}"
+    try:
+        source = read_config(run_dir)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{where}: {e}") from None
+    if source.kind != "peract":
+        raise ValueError(f"{where}: a run of kind {source.kind!r}; transfer needs a unimanual 'peract' "
+                         "run (python -m experiments.pretrain_unimanual)")
+    ignore = EXECUTION_FIELDS + TRAINING_ONLY_FIELDS
+    diff = [d for d in config_diff(source, config, ignore=ignore) if d[0].startswith("model.")]
+    if diff:
+        name, have, want = diff[0]
+        raise ValueError(f"{where}: the unimanual run has {name}={have!r} but this config has "
+                         f"{name}={want!r} (the transferred PerAct must have the same sizes; pretrain "
+                         "with the same variant)")
+    if latest_step(run_dir) is None:
+        raise FileNotFoundError(f"{where}: the run has no checkpoint")
+    return source
+
+
+def transfer_report(labels) -> dict:
+    """{'copied': [paths], 'expanded': [...], 'new': [...]} of a `transferred_params` labels tree."""
+    out = {"copied": [], "expanded": [], "new": []}
+    for path, label in jax.tree_util.tree_leaves_with_path(labels):
+        out[label].append(_path_str(path))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------
 # Metrics
 # ---------------------------------------------------------------------------------------------------
@@ -792,14 +1005,15 @@ class MetricsWriter:
         if os.path.exists(self.path):   # drop records after the checkpoint we resume from
             with open(self.path) as f:
                 kept = [l for l in f if l.strip() and json.loads(l).get("step", 0) <= resume_step]
-            _atomic_write_text(self.path, "".join(kept))
+            fileio.atomic_write_text(self.path, "".join(kept))
         self.log_fn = log_fn
 
     def write(self, record: dict) -> None:
         with open(self.path, "a") as f:
             f.write(json.dumps(record) + "\n")
         if self.log_fn is not None:
-            keys = ("loss", "bc", "right/translation_acc", "left/translation_acc", "grad_norm")
+            keys = ("loss", "bc", "skill_loss", "voxel_loss", "right/translation_acc",
+                    "left/translation_acc", "grad_norm")
             parts = [f"{k} {record[k]:.4g}" for k in keys if k in record]
             self.log_fn(f"step {record['step']} | " + " | ".join(parts)
                         + f" | {record['steps_per_sec']:.2f} steps/s")
@@ -814,10 +1028,28 @@ class TrainResult(NamedTuple):
     start_step: int         # the step this call started from (> 0 when resumed)
 
 
+def _num_skills(config: ExperimentConfig) -> int:
+    """K primitives the kind needs in the buffer's skill bank (0 = none)."""
+    fn = MODEL_KINDS[config.kind].num_skills
+    return 0 if fn is None else int(fn(config))
+
+
+def skill_texts(config: ExperimentConfig) -> Optional[tuple[str, ...]]:
+    """The texts of the skill bank the kind needs in its buffer (`build_buffer(skill_texts=...)`):
+    the first K of `language.SKILL_TEXTS`, or None if the kind needs no skill bank."""
+    k = _num_skills(config)
+    return tuple(language.SKILL_TEXTS[:k]) if k else None
+
+
 def check_setup(config: ExperimentConfig, buffer: DemoBuffer, mesh: Mesh) -> None:
     """Everything that can be checked before compiling (raises ValueError naming the problem)."""
     validate(config)
     data_lib.check_buffer(buffer, config.data, config.model.lang_dim, config.model.lang_len)
+    k = _num_skills(config)
+    if k and buffer.num_skills != k:
+        raise ValueError(f"kind {config.kind!r} needs a buffer with a skill bank of {k} primitives "
+                         f"(anybimanual.num_skills), the buffer has {buffer.num_skills}; build it with "
+                         "data.build_buffer(..., skill_texts=train.skill_texts(config))")
     if config.train.batch_size % mesh.size:
         raise ValueError(f"train.batch_size ({config.train.batch_size}) must be divisible by the "
                          f"number of devices ({mesh.size})")
@@ -860,7 +1092,9 @@ def train(config: ExperimentConfig, buffer: DemoBuffer, out_dir: str, *, resume:
       resume: continue from the latest checkpoint in `out_dir` (its config must match this one except
         RESUMABLE_FIELDS); False with existing checkpoints raises.
       init_params: initial parameters (e.g. transferred from another model; float32, the model's
-        tree) used instead of the seed's init when a run starts; ignored when resuming.
+        tree) used instead of the seed's init when a run starts; ignored when resuming. Without
+        them, a config with `init_from` starts from that unimanual PerAct run, transferred
+        (`transferred_params`; the copied / expanded / new parameters listed in `transfer.json`).
       log_fn: receives one line per metrics record (None: silent).
 
     Returns:
@@ -868,13 +1102,16 @@ def train(config: ExperimentConfig, buffer: DemoBuffer, out_dir: str, *, resume:
 
     Raises:
       ValueError: bad config, buffer/config mismatch, batch not divisible by the devices, an
-        existing run with another config, `init_params` not matching the model or an `optim.frozen`
-        prefix matching no parameter (all before anything is compiled).
+        existing run with another config, `init_params` not matching the model, an `optim.frozen`
+        prefix matching no parameter, or an `init_from` run of another kind or size (all before
+        anything is compiled); FileNotFoundError for an `init_from` that is no training run.
       FloatingPointError: a non-finite loss term or gradient, naming the step (1-based count of
         updates) and the first non-finite term; the checkpoints written before stay intact.
     """
     mesh = make_mesh(config.train.num_devices)
     check_setup(config, buffer, mesh)
+    if config.init_from and init_params is None and latest_step(out_dir) is None:
+        check_init_source(config, config.init_from)      # before anything is written or compiled
     os.makedirs(out_dir, exist_ok=True)
     buffer = jax.device_put(buffer, NamedSharding(mesh, P()))
     t = config.train
@@ -887,6 +1124,15 @@ def train(config: ExperimentConfig, buffer: DemoBuffer, out_dir: str, *, resume:
         if init_params is not None:
             check_params(init_params, abstract.params, "init_params")
         state, start = _resume(config, out_dir, manager, abstract)
+        if state is None and init_params is None and config.init_from:
+            init_params, labels = transferred_params(config, buffer, config.init_from, mesh)
+            report = transfer_report(labels)
+            fileio.atomic_write_text(os.path.join(out_dir, TRANSFER_FILE), json.dumps(
+                {"init_from": config.init_from, "expand": config.transfer.expand,
+                 "freeze": config.transfer.freeze, **report}, indent=1) + "\n")
+            if log_fn is not None:
+                log_fn(f"initialised from {config.init_from}: " + ", ".join(
+                    f"{len(v)} {k}" for k, v in report.items()) + f" parameters ({TRANSFER_FILE})")
         save_config(config, out_dir)
         writer = MetricsWriter(out_dir, start, log_fn)
         if state is None:

@@ -30,12 +30,21 @@ Every other parameter is copied and must have the same shape. Errors (ValueError
 mismatching parameter (e.g. a checkpoint of another voxel size or width) with both shapes, a
 missing source parameter, or a source parameter that nothing uses.
 
+PerAct2 ("PerAct2 + pretraining", the paper's Table 1): pass the PerAct2's `PerActConfig` as `cfg`
+(and PerAct2 params as `template`). The mapping is the 'peract2' backbone's, one level up, with the
+shared encoder cross-attention: cross_attn <- perceiver/cross_attn (both arms' latents start from the
+one PerAct cross-attention); {right,left}_latents, decoders, heads, encoder, lang_proj,
+pos_encoding, upsampler, latents as above; joint: new; the proprio kernel [low_dim] -> [2 low_dim]
+is the only expanded parameter (`expand` as above: 'duplicate' makes the shared encoder see the sum
+of the two arms' proprio features at first, 'zero' only the right arm's).
+
 Freezing: `transfer_labels(template, cfg)` labels every leaf 'copied', 'expanded' or 'new';
 `trainable_mask(template, cfg, freeze)` is True for trainable leaves (freeze='none' | 'loaded':
 copied and expanded leaves frozen, as the official code freezes every parameter whose name is in the
 checkpoint | 'copied': only unchanged copies frozen, the expanded ones train);
 `freeze_optimizer(tx, template, cfg, freeze)` wraps an optax optimizer with `optax.multi_transform`
-so frozen leaves get zero updates (and no optimizer state, no weight decay).
+so frozen leaves get zero updates (and no optimizer state, no weight decay); with template=None the
+labels are computed from the params the optimizer is initialised with.
 """
 from __future__ import annotations
 
@@ -56,9 +65,22 @@ _FREEZE = ("none", "loaded", "copied")
 ARM_NAMES = config_lib.ARM_NAMES
 
 
-def unimanual_template(cfg: anybimanual.AnyBimanualConfig):
+def _as_target(template, cfg):
+    """(template, AnyBimanualConfig, unwrap): a PerAct2 target (cfg a PerActConfig) becomes the
+    'peract2' backbone of an AnyBimanual without modules, its params under 'backbone'."""
+    if isinstance(cfg, config_lib.PerActConfig):
+        wrapped = None if template is None else {"backbone": template}
+        ab = anybimanual.AnyBimanualConfig(peract=cfg, backbone="peract2", use_skill_manager=False,
+                                           use_visual_aligner=False)
+        return wrapped, ab, lambda tree: tree["backbone"]
+    if not isinstance(cfg, anybimanual.AnyBimanualConfig):
+        raise TypeError(f"cfg must be an AnyBimanualConfig or a PerActConfig (PerAct2), got {type(cfg)}")
+    return template, cfg, lambda tree: tree
+
+
+def unimanual_template(cfg):
     """Parameter shapes of the unimanual PerAct that `cfg` transfers from (eval_shape)."""
-    pc = cfg.peract
+    pc = _as_target(None, cfg)[1].peract
     return peract.abstract_params(peract.PerAct(pc), config_lib.observation_spec(pc, 1, num_arms=1))
 
 
@@ -77,7 +99,7 @@ def _source_path(target: tuple, cfg) -> Optional[tuple]:
         return target[1:]
     if head == "latents":
         return ("perceiver", "latents")
-    if head in ("right_cross_attn", "left_cross_attn"):
+    if head in ("right_cross_attn", "left_cross_attn", "cross_attn"):   # (cross_attn: PerAct2)
         return ("perceiver", "cross_attn") + rest
     if head in ("right_latents", "left_latents"):
         return ("perceiver",) + rest
@@ -153,7 +175,8 @@ def plan(source, template, cfg):
     """Checks `source` (PerAct params) against `template` (AnyBimanual params; arrays or
     ShapeDtypeStructs) and returns {target path: (source path or None, kind)} with kind in
     'copy', 'new', 'positions', 'duplicate', 'input', 'dense0' (and its axis: (path, kind, axis)).
-    Raises ValueError naming the first problem."""
+    Raises ValueError naming the first problem. (A PerAct2 target: paths under 'backbone'.)"""
+    template, cfg, _ = _as_target(template, cfg)
     src = traverse_util.flatten_dict(dict(source))
     tgt = traverse_util.flatten_dict(dict(template))
     out, used = {}, set()
@@ -193,6 +216,7 @@ def load_unimanual(peract_params, template, cfg, expand: str = "duplicate"):
     (expanded where wider, see the module docstring). `expand`: 'duplicate' or 'zero'."""
     if expand not in _EXPAND:
         raise ValueError(f"expand must be one of {_EXPAND}, got {expand!r}")
+    template, cfg, unwrap = _as_target(template, cfg)
     mapping = plan(peract_params, template, cfg)
     src = traverse_util.flatten_dict(dict(peract_params))
     tgt = traverse_util.flatten_dict(dict(template))
@@ -206,15 +230,16 @@ def load_unimanual(peract_params, template, cfg, expand: str = "duplicate"):
             x = _expand(jnp.asarray(src[s_path], tgt[path].dtype), kind, axis, cfg, expand)
             assert x.shape == tuple(tgt[path].shape), (path, x.shape, tgt[path].shape)
             loaded[path] = x
-    return traverse_util.unflatten_dict(loaded)
+    return unwrap(traverse_util.unflatten_dict(loaded))
 
 
 def transfer_labels(template, cfg):
     """Pytree like `template` of 'copied' | 'expanded' | 'new' (needs only shapes)."""
-    mapping = plan(unimanual_template(cfg), template, cfg)
+    wrapped, ab, unwrap = _as_target(template, cfg)
+    mapping = plan(unimanual_template(ab), wrapped, ab)
     names = {"new": "new", "copy": "copied"}
     flat = {p: names.get(kind, "expanded") for p, (_, kind, _) in mapping.items()}
-    return traverse_util.unflatten_dict(flat)
+    return unwrap(traverse_util.unflatten_dict(flat))
 
 
 def trainable_mask(template, cfg, freeze: str = "loaded"):
@@ -227,7 +252,12 @@ def trainable_mask(template, cfg, freeze: str = "loaded"):
 
 
 def freeze_optimizer(tx: optax.GradientTransformation, template, cfg, freeze: str = "loaded"):
-    """`tx` on the trainable leaves, zero updates (no state) on the frozen ones."""
-    labels = jax.tree_util.tree_map(lambda t: "train" if t else "freeze",
-                                    trainable_mask(template, cfg, freeze))
-    return optax.multi_transform({"train": tx, "freeze": optax.set_to_zero()}, labels)
+    """`tx` on the trainable leaves, zero updates (no state) on the frozen ones. template=None: the
+    labels come from the params passed to `init` (shapes only)."""
+    def labels(params):
+        return jax.tree_util.tree_map(lambda t: "train" if t else "freeze",
+                                      trainable_mask(params, cfg, freeze))
+    if freeze not in _FREEZE:
+        raise ValueError(f"freeze must be one of {_FREEZE}, got {freeze!r}")
+    return optax.multi_transform({"train": tx, "freeze": optax.set_to_zero()},
+                                 labels if template is None else labels(template))

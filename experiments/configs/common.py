@@ -1,13 +1,19 @@
 """Shared pieces of the training configs: the size variants, loading `path.py:variant`, and typed
 `--config.key=value` overrides.
 
-A config file defines `get_config(variant) -> train.ExperimentConfig` for variant in VARIANTS:
+A config file defines `get_config(variant) -> train.ExperimentConfig` for variant in VARIANTS (a file
+may accept more, e.g. anybimanual.py's 'paper+official'):
   tiny   CPU tests: `PerActConfig.tiny()` (V=16), no dropout, batch 4, 300 steps, lr 4e-3 (overfits in 300 CPU steps);
   small  one GPU, minutes: `PerActConfig.small()` (V=48), batch 8, 10k steps;
   paper  the paper's sizes and schedule: V=100, 2048 x 512 latents, depth 6, batch 4, 100k steps,
          LAMB lr 5e-4, weight decay 1e-6 (AnyBimanual / PerAct2).
 All variants use the six cameras, the PerAct scene bounds and the PerAct SE(3) augmentation (+-12.5%
 translation, +-45 degrees yaw in 5-degree steps).
+
+Sweeps: a config file may define `sweeps(variant) -> {sweep name: [override dict, ...]}` (each dict
+maps dotted keys to `--config.key=value` text; one dict per run), and/or the older single-sweep
+`sweep(variant) -> [override dict, ...]`, which counts as the one sweep named 'default' when there is
+no `sweeps`. `load_sweeps('path.py:variant')` reads either.
 
 Overrides name dotted fields of the config tree (`train.batch_size`, `model.dtype`, `augment.enabled`,
 `data.cameras`, ...). Values are parsed by the field's type: ints, floats, bools (true/false/1/0),
@@ -79,8 +85,8 @@ def check_variant(variant: str) -> None:
 # ---------------------------------------------------------------------------------------------------
 # Loading `path.py:variant`
 # ---------------------------------------------------------------------------------------------------
-def load_config(spec: str, default_variant: str = "small") -> ExperimentConfig:
-    """`experiments/configs/peract2.py:small` -> that file's `get_config('small')`."""
+def _load_module(spec: str, default_variant: str):
+    """'path.py:variant' -> (the config file's module, variant)."""
     path, _, variant = spec.partition(":")
     variant = variant or default_variant
     if not os.path.isfile(path):
@@ -91,6 +97,30 @@ def load_config(spec: str, default_variant: str = "small") -> ExperimentConfig:
     module = importlib.util.module_from_spec(module_spec)
     sys.modules[name] = module
     module_spec.loader.exec_module(module)
+    return module, variant
+
+
+def load_sweeps(spec: str, default_variant: str = "small") -> dict:
+    """The sweeps of a config file: `sweeps(variant)`, else {'default': sweep(variant)}, else {}."""
+    module, variant = _load_module(spec, default_variant)
+    path = spec.partition(":")[0]
+    if hasattr(module, "sweeps"):
+        out = module.sweeps(variant)
+    elif hasattr(module, "sweep"):
+        out = {"default": module.sweep(variant)}
+    else:
+        return {}
+    if not isinstance(out, Mapping) or not all(
+            isinstance(rows, (list, tuple)) and all(isinstance(r, Mapping) for r in rows)
+            for rows in out.values()):
+        raise ValueError(f"{path}: sweeps must be {{name: [override dict, ...]}}, got {out!r}")
+    return {name: [dict(r) for r in rows] for name, rows in out.items()}
+
+
+def load_config(spec: str, default_variant: str = "small") -> ExperimentConfig:
+    """`experiments/configs/peract2.py:small` -> that file's `get_config('small')`."""
+    module, variant = _load_module(spec, default_variant)
+    path = spec.partition(":")[0]
     if not hasattr(module, "get_config"):
         raise ValueError(f"--config: {path} defines no get_config(variant)")
     config = module.get_config(variant)

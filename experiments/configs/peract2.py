@@ -11,7 +11,17 @@ def get_config(variant: str = "small"):
     return common.base_config("peract2", variant)
 
 
+def sweeps(variant: str = "small"):
+    """{sweep name: override sets} (for `--config.key=value` launchers): 'lr_precision', a
+    learning-rate x precision grid. ("PerAct2 + pretraining" is this config with
+    `--init-from RUN_DIR`, a unimanual PerAct run.)"""
+    del variant
+    return {
+        "lr_precision": [{"optim.learning_rate": str(lr), "model.dtype": dtype}
+                         for lr in (2.5e-4, 5e-4, 1e-3) for dtype in ("float32", "bfloat16")],
+    }
+
+
 def sweep(variant: str = "small"):
-    """Override sets of a learning-rate x precision sweep (for `--config.key=value` launchers)."""
-    return [{"optim.learning_rate": str(lr), "model.dtype": dtype}
-            for lr in (2.5e-4, 5e-4, 1e-3) for dtype in ("float32", "bfloat16")]
+    """The 'lr_precision' sweep (the single-sweep convention)."""
+    return sweeps(variant)["lr_precision"]
