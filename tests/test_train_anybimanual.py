@@ -35,7 +35,7 @@ CONFIGS = os.path.join(REPO, "experiments", "configs")
 AB_CONFIG = os.path.join(CONFIGS, "anybimanual.py")
 UNI_CONFIG = os.path.join(CONFIGS, "peract.py")
 TASKS = ",".join(conftest.TINY_DEMO_TASKS)
-AB_STEPS = 60
+AB_STEPS = 40
 
 
 def _instructions(datasets):
@@ -78,13 +78,24 @@ def uni_run(tiny_demo_root, lang_dir, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ab_run(uni_run, tiny_demo_root, lang_dir, tmp_path_factory):
-    """experiments.train: tiny AnyBimanual (both modules) --init-from the pretraining run."""
+    """experiments.train: tiny AnyBimanual (both modules) --init-from the pretraining run. The
+    initial params that train() got from `transferred_params` are recorded (the real function)."""
     out = str(tmp_path_factory.mktemp("ab") / "run")
-    result = train_cli.main([
-        "--config", AB_CONFIG + ":tiny", "--data", tiny_demo_root, "--tasks", TASKS, "--lang", lang_dir,
-        "--out", out, "--init-from", uni_run[0], "--config.augment.enabled=false",
-        f"--config.train.num_steps={AB_STEPS}", "--config.train.checkpoint_every=30"])
-    return out, result
+    recorded = []
+
+    def recording(*args, **kwargs):
+        recorded.append(real(*args, **kwargs))
+        return recorded[-1]
+
+    real = train_lib.transferred_params
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train_lib, "transferred_params", recording)
+        result = train_cli.main([
+            "--config", AB_CONFIG + ":tiny", "--data", tiny_demo_root, "--tasks", TASKS, "--lang", lang_dir,
+            "--out", out, "--init-from", uni_run[0], "--config.augment.enabled=false",
+            f"--config.train.num_steps={AB_STEPS}", "--config.train.checkpoint_every=20"])
+    assert len(recorded) == 1
+    return out, result, recorded[0]
 
 
 def _records(out_dir):
@@ -122,13 +133,14 @@ def test_pretrain_rejects_other_kinds_and_unknown_tasks(tmp_path):
 
 @pytest.mark.slow
 def test_anybimanual_trains_from_the_unimanual_run(ab_run, uni_run):
-    out, result = ab_run
+    out, result, _ = ab_run
     records = _records(out)
     assert [r["step"] for r in records] == list(range(10, AB_STEPS + 1, 10))
     for r in records:     # the aux losses are separate, finite metrics
         for key in ("skill_loss", "voxel_loss", "skill_entropy", "aux_loss", "mask_mean", "bc", "loss"):
             assert np.isfinite(r[key]), (key, r)
     first, last = records[0], records[-1]
+    print("\nAnyBimanual from the unimanual run, loss per 10 steps:", [round(r["loss"], 3) for r in records])
     assert last["loss"] < 0.8 * first["loss"], f"loss {first['loss']:.3f} -> {last['loss']:.3f}"
     assert last["skill_loss"] > 0 and last["voxel_loss"] != 0
     config = train_lib.read_config(out)
@@ -145,15 +157,14 @@ def test_anybimanual_trains_from_the_unimanual_run(ab_run, uni_run):
 
 @pytest.mark.slow
 def test_transferred_weights_equal_the_unimanual_ones(ab_run, uni_run, tiny_demo_root, lang_dir):
-    """The initial params (the same compiled init as the run's) hold the unimanual weights wherever
-    the transfer plan copies them, their duplicates where it widens them, and the buffer's bank."""
-    out, _ = ab_run
+    """The params the run started from hold the unimanual weights wherever the transfer plan copies
+    them, and their duplicates where it widens them; the buffer holds the cached skill bank."""
+    out, _, (params, labels) = ab_run
     config = train_lib.read_config(out)
     buffer = train_cli.load_buffer(config, tiny_demo_root, list(conftest.TINY_DEMO_TASKS), lang_dir,
                                    "minilm")
     cache = language.EmbeddingCache.load(language.cache_path(lang_dir, "minilm"))
     np.testing.assert_array_equal(buffer.skill_tokens, cache.lookup(list(language.SKILL_TEXTS))[0])
-    params, labels = train_lib.transferred_params(config, buffer, uni_run[0])
     _, uni = train_lib.load_checkpoint(uni_run[0])
     target = train_lib.transfer_target(config)
     mapping = transfer.plan(uni, params, target)
