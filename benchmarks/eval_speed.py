@@ -1,0 +1,104 @@
+"""Evaluation throughput: episodes/minute of the policy-in-the-loop rollout, and the full protocol time.
+
+    python -m benchmarks.eval_speed --config experiments/configs/peract2.py:small [--tasks all]
+        [--batch 50] [--image-size 128] [--max-steps 25] [--episodes 100] [--repeats 2]
+
+For each task: the config's model with freshly initialised parameters (the speed does not depend on
+the weights) and random instruction embeddings drives `--batch` episodes through one jitted rollout
+(envs.rollout: render six cameras -> voxelise -> policy -> env.step, `--max-steps` keyframes; a
+`lax.scan` always runs the whole budget, so the time is that of full-length episodes). Reports the
+compile time (first call), the best of `--repeats` timed calls per batch, episodes/minute, and the
+protocol time = sum over tasks of ceil(episodes / batch) batches (compiles excluded). Prints a
+Markdown table and one JSON line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from anybimanual_jax import evaluation
+from anybimanual_jax.models import config as config_lib
+from anybimanual_jax.models import skill_manager
+from anybimanual_jax.training import train as train_lib
+from experiments import evaluate
+from experiments.configs import common
+
+
+def random_params(config, bank):
+    """Fresh parameters of the config's model (one observation of batch 1; jitted init)."""
+    module = train_lib.build_model(config)
+    obs = config_lib.observation_spec(config.model, 1, num_arms=2 if evaluate.is_bimanual(config) else 1)
+    obs = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
+    init = jax.jit(lambda o, b: module.init(jax.random.key(0), *evaluate._test_inputs(o, config, b),
+                                            deterministic=True)["params"])
+    return init(obs, bank)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", required=True, help="path.py:variant")
+    p.add_argument("--tasks", default="all")
+    p.add_argument("--batch", type=int, default=50)
+    p.add_argument("--episodes", type=int, default=100, help="episodes per task of the protocol")
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--max-steps", type=int, default=25)
+    p.add_argument("--repeats", type=int, default=2)
+    args = p.parse_args(argv)
+    config = common.load_config(args.config)
+    tasks = evaluate.select_tasks(args.tasks, config)
+    m = config.model
+    texts = evaluate.skill_texts(config)
+    bank = None
+    if texts:
+        bank = skill_manager.random_skill_bank(jax.random.key(1), len(texts), m.lang_len, m.lang_dim)
+    params = random_params(config, bank)
+    rows = []
+    for task in tasks:
+        env = evaluate.make_env(task, config, (args.image_size, args.image_size), args.max_steps)
+        nv = env.num_variations
+        tokens = jax.random.normal(jax.random.key(2), (nv, m.lang_len, m.lang_dim))
+        mask = jnp.ones((nv, m.lang_len), bool)
+        policy = evaluate.model_policy(config, params, tokens, mask, env.acting_arm, bank)
+        run = evaluation.make_runner(env, policy)
+        seeds = jnp.asarray(evaluation.evaluation_seeds(args.batch), jnp.int32)
+        start = time.perf_counter()
+        jax.block_until_ready(run(seeds))
+        compile_s = time.perf_counter() - start
+        best = float("inf")
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(run(seeds))
+            best = min(best, time.perf_counter() - start)
+        batches = math.ceil(args.episodes / args.batch)
+        rows.append({"task": task, "compile_s": compile_s, "batch_s": best,
+                     "episodes_per_min": 60 * args.batch / best,
+                     "keyframes_per_s": args.batch * args.max_steps / best,
+                     "protocol_s": batches * best})
+        print(f"{task}: compile {compile_s:.1f} s, {best:.2f} s per batch of {args.batch}", flush=True)
+    total = sum(r["protocol_s"] for r in rows)
+    device = jax.devices()[0].device_kind
+    print(f"\n{args.config}, {device}, batch {args.batch}, {args.image_size}px, {args.max_steps} keyframes\n")
+    print("| task | compile s | s / batch | episodes / min | keyframes / s |")
+    print("|---|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['task']} | {r['compile_s']:.1f} | {r['batch_s']:.2f} | {r['episodes_per_min']:.0f} | "
+              f"{r['keyframes_per_s']:.0f} |")
+    print(f"\nprotocol ({len(tasks)} tasks x {args.episodes} episodes x {args.max_steps} keyframes, "
+          f"compiles excluded): {total:.0f} s = {total / 60:.1f} min")
+    summary = {"config": args.config, "device": device, "batch": args.batch,
+               "image_size": args.image_size, "max_steps": args.max_steps,
+               "episodes": args.episodes, "tasks": rows, "protocol_s": total,
+               "params": int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))}
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
