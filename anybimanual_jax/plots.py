@@ -182,10 +182,14 @@ def skill_clustering_figure(weights: np.ndarray, groups: Sequence[str], path: st
   proj, ratio = pca(w, 2)
   plt = _pyplot()
   fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-  sc = axes[0].scatter(proj[:, 0], proj[:, 1], c=labels, cmap="tab10", s=18)
+  tab10 = plt.get_cmap("tab10")
+  for j in range(labels.max() + 1):
+    sel = labels == j
+    axes[0].scatter(proj[sel, 0], proj[sel, 1], s=18, color=tab10(j % 10),
+                    label=f"cluster {j} ({sel.sum()})")
   axes[0].set(title=f"k-means (k={labels.max() + 1})", xlabel=f"PC1 ({100 * ratio[0]:.0f}%)",
               ylabel=f"PC2 ({100 * ratio[1]:.0f}%)")
-  fig.colorbar(sc, ax=axes[0], label="cluster")
+  axes[0].legend(fontsize=7, loc="best")
   names = list(dict.fromkeys(groups))
   cmap = plt.get_cmap("tab20")
   for i, g in enumerate(names):

@@ -80,13 +80,13 @@ _ABL = lambda sm, va: (("anybimanual.use_skill_manager", sm), ("anybimanual.use_
 TABLE2 = (
     Row("peract2", "PerAct2", "peract2.py", paper=((100, 14.67),),
         note="paper row 1 (its 14.67 equals PerAct2's Table 1 average)"),
-    Row("baseline", "AnyBimanual, no modules", "anybimanual.py", _ABL("false", "false"), True,
+    Row("baseline", "AnyBimanual: no modules", "anybimanual.py", _ABL("false", "false"), True,
         paper=((100, 16.75),), note="paper row 2 (REFERENCE.md does not name it)"),
-    Row("visual_aligner", "+ visual aligner", "anybimanual.py", _ABL("false", "true"), True,
+    Row("visual_aligner", "AnyBimanual: visual aligner only", "anybimanual.py", _ABL("false", "true"), True,
         paper=((100, 19.75),)),
-    Row("skill_manager", "+ skill manager", "anybimanual.py", _ABL("true", "false"), True,
+    Row("skill_manager", "AnyBimanual: skill manager only", "anybimanual.py", _ABL("true", "false"), True,
         paper=((100, 25.67),)),
-    Row("full", "+ both (AnyBimanual)", "anybimanual.py", _ABL("true", "true"), True,
+    Row("full", "AnyBimanual: both (full)", "anybimanual.py", _ABL("true", "true"), True,
         paper=((100, 32.00),)),
 )
 TABLES = {1: TABLE1, 2: TABLE2}
