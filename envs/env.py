@@ -200,11 +200,15 @@ def make_config(**overrides: Any) -> EnvConfig:
 
 
 def load(name: str, **overrides: Any) -> Env:
-  """Build the env of a registered task. Overrides are EnvConfig fields; nested ones as dicts.
+  """Build the env of a registered task. Overrides are EnvConfig fields; nested ones as dicts. The
+  task's `scene_defaults` (SceneConfig fields it needs) apply where `overrides["scene"]` is silent.
 
   Example: `load("push_box", camera={"height": 64, "width": 64}, controller={"move_substeps": 60})`.
   """
   if name not in task_base.REGISTRY:
     raise ValueError(f"unknown task {name!r}; known tasks: {sorted(task_base.REGISTRY)}")
+  task_cls = task_base.REGISTRY[name]
+  if task_cls.scene_defaults:
+    overrides = {**overrides, "scene": {**task_cls.scene_defaults, **dict(overrides.get("scene") or {})}}
   config = make_config(**overrides)
-  return Env(task_base.REGISTRY[name](**config.task), config)
+  return Env(task_cls(**config.task), config)

@@ -66,6 +66,8 @@ class HandoverItem(base.Task):
     return {
         "half_size": (0.12, 0.02, 0.02),   # item box half extents (long axis = item x)
         "density": 3200.0,                 # kg/m^3: 1.2 kg items (see the module docstring)
+        "shape": "box",
+        "items_collide": True,
         "slot_spacing": 0.11,              # x distance between neighbouring items
         "slot_x_centre": 0.2,
         "jitter_x": 0.01,
@@ -91,11 +93,22 @@ class HandoverItem(base.Task):
 
   # ---------------------------------------------------------------------------------------------
   def assets(self):
-    hx, hy, hz = self.config["half_size"]
+    cfg = self.config
+    hx, hy, hz = cfg["half_size"]
+    if cfg["shape"] == "box":
+      shape = f'type="box" size="{hx} {hy} {hz}"'
+    elif cfg["shape"] == "capsule":   # radius hz, the same overall length along the item x axis
+      shape = f'type="capsule" size="{hz}" fromto="{hz - hx} 0 0 {hx - hz} 0 0"'
+    else:
+      raise ValueError(f"{self.name}: shape must be 'box' or 'capsule', got {cfg['shape']!r}")
+    collide = ""
+    if not cfg["items_collide"]:
+      c, a = robot.COLLISION_CLASSES["object"]
+      collide = f'contype="{c}" conaffinity="{a & ~robot.OBJECT}"'
     bodies = "\n".join(
         f'<body name="{n}" pos="{0.1 * i} -0.2 {scene_lib.TABLE_HEIGHT + hz}"><freejoint/>'
-        f'<geom name="{n}_geom" class="object" type="box" size="{hx} {hy} {hz}" '
-        f'density="{self.config["density"]}" rgba="{_RGBA[c]}"/>'
+        f'<geom name="{n}_geom" class="object" {shape} {collide} '
+        f'density="{cfg["density"]}" rgba="{_RGBA[c]}"/>'
         f'</body>' for i, (n, c) in enumerate(zip(self.item_names(), self.colours)))
     return scene_lib.TaskAssets(worldbody=bodies, graspable=self.item_names())
 

@@ -10,8 +10,10 @@ the fingers close on air just over the ball and nothing pushes it before the wel
 table rolls away from the lightest touch); the margin (2 cm) accepts that gap. Both welds hold one body
 while the arms move in sync.
 
-Success: the ball's centre is at least `lift_height` above its resting height and both grippers hold
-it (info["held"] has the ball's slot for both arms).
+Success: the ball's centre is at least `lift_height` above its resting height, both grippers hold it
+(info["held"] has the ball's slot for both arms), and it is held *between* them: the segment from one
+TCP to the other passes through the ball, its centre projecting onto the middle 60% of the segment
+(two grasps side by side on its top would not do).
 
 Expert keyframes:
   0. both arms, over lifted paths, to pre-grasp poses 8 cm back along their approach axes, open;
@@ -96,9 +98,15 @@ class LiftBall(base.Task):
 
   def success(self, data, info):
     c = self.config
-    lifted = data.xpos[self._ball][2] >= T + c["radius"] + c["lift_height"]
+    ball = data.xpos[self._ball]
+    lifted = ball[2] >= T + c["radius"] + c["lift_height"]
     held = jnp.all(info["held"] == self._slot)
-    return lifted & held
+    tcp = data.site_xpos[jnp.asarray(self.bound.index.tcp_site)]
+    span = tcp[1] - tcp[0]
+    t = (ball - tcp[0]) @ span / jnp.maximum(span @ span, 1e-9)
+    off_line = jnp.linalg.norm(ball - tcp[0] - t * span)
+    between = (t >= 0.2) & (t <= 0.8) & (off_line < c["radius"])
+    return lifted & held & between
 
   # ---------------------------------------------------------------------------------------------
   def grasp_poses(self, centre):

@@ -32,6 +32,7 @@ class LiftTray(base.Task):
   name = "lift_tray"
   kind = "bimanual"
   num_expert_steps = 5
+  scene_defaults = {"solver_iterations": 8}   # the tray's cube needs them (see tests/test_tasks_sync.py)
 
   @classmethod
   def default_config(cls):

@@ -74,8 +74,8 @@ class PressButtons(base.Task):
         "press_depth": 0.014,     # expert: push the cap top this far below its rest height
         "approach": 0.06,         # expert: height of the pre-press pose above the cap top
         "spring_stiffness": 150.0,   # N/m; preloaded by `travel` / 2 against the upper stop
-        "cap_half": 0.02,         # half width of the square cap
-        "hole_half": 0.024,       # half width of the hole in the collar (> cap_half)
+        "cap_half": 0.026,        # half width of the square cap (a fingertip 5 mm = half a voxel off
+        "hole_half": 0.03,        #   centre still lands on it); half width of the hole in the collar
     }
 
   def instructions(self):
