@@ -10,8 +10,8 @@
   --batch     episodes run in parallel (one compiled rollout per task; the last batch is padded).
   --step      which checkpoint: `latest` (default) or a step number.
   --max-steps keyframe budget per episode (default: the task's, 25); episodes stop at success.
-  --videos K  record the first K episodes of each task (K <= --batch: the first batch runs with its
-              observations recorded): six-camera GIFs, a voxel-grid + translation
+  --videos K  record the first K episodes of each task (K <= --batch; K = --batch records the first
+              batch itself, a smaller K re-runs those K episodes recorded): six-camera GIFs, a voxel-grid + translation
               heatmap figure of the first frame for both arms, and introspection arrays (skill weights,
               entropies, voxel masks of models that return them) for experiments.plots.
   --data      demo root the run was trained on: the eval cameras then get the demos' image size
@@ -459,13 +459,19 @@ def main(argv=None) -> dict:
         env = make_env(task, config, size, args.max_steps)
         policy = model_policy(config, params, *lang[task], acting_arm=env.acting_arm,
                               skill_bank=bank)
-        if args.videos:   # the first batch recorded (one compiled rollout when batch >= episodes)
+        k = min(args.videos, batch)
+        if k and k == batch:   # the first batch runs recorded: one compiled rollout if it is the only one
             recs, out = record_first_batch(env, policy, batch, args.episodes)
             if args.episodes > batch:
                 recs += evaluation.evaluate_task(env, policy, args.episodes - batch, batch,
                                                  seed_offset=evaluation.EVAL_SEED_OFFSET + batch)
-            info["files"][task] = record_task(env, config, params, out, recs[:min(args.videos, batch)],
-                                              lang[task], out_dir, bank)
+            info["files"][task] = record_task(env, config, params, out, recs[:batch], lang[task],
+                                              out_dir, bank)
+        elif k:                # a separate recorded rollout of only the first k episodes (less memory)
+            recs = evaluation.evaluate_task(env, policy, args.episodes, batch)
+            shown, out = record_first_batch(env, policy, k, k)
+            info["files"][task] = record_task(env, config, params, out, shown, lang[task], out_dir,
+                                              bank)
         else:
             recs = evaluation.evaluate_task(env, policy, args.episodes, batch)
         records += recs

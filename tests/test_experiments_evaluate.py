@@ -33,7 +33,7 @@ def test_evaluate_cli_writes_tables_videos_and_figures(tiny_run, tiny_demo_root,
   run, lang = tiny_run
   out = str(tmp_path / "eval")
   result = evaluate.main(["--run", run, "--episodes", "2", "--batch", "2", "--max-steps", "2",
-                          "--videos", "1", "--data", tiny_demo_root, "--lang", lang, "--out", out])
+                          "--videos", "2", "--data", tiny_demo_root, "--lang", lang, "--out", out])
   assert result["info"]["step"] == 4 and result["info"]["tasks"] == [TASK]
   for name in ("results.md", "results.csv", "results.json", "episodes.jsonl", "eval_info.json"):
     assert os.path.isfile(os.path.join(out, name)), name
@@ -43,14 +43,15 @@ def test_evaluate_cli_writes_tables_videos_and_figures(tiny_run, tiny_demo_root,
   rows = {r["name"]: r for r in json.load(open(os.path.join(out, "results.json")))}
   assert rows[TASK]["episodes"] == 2 and rows[TASK]["ci_high"] > rows[TASK]["ci_low"]
   assert "Average" in rows and "Long" in rows
-  seed = episodes[0]["seed"]
-  with Image.open(os.path.join(out, "videos", f"{TASK}_seed{seed}.gif")) as im:
-    assert im.n_frames == episodes[0]["steps"] + 1
-    assert im.size == (3 * 16, 2 * 16)   # six 16 x 16 cameras, 2 x 3 tiles
+  for e in episodes:   # --videos = --batch: the one (recorded) batch gives the table and the GIFs
+    with Image.open(os.path.join(out, "videos", f"{TASK}_seed{e['seed']}.gif")) as im:
+      assert im.n_frames == e["steps"] + 1
+      assert im.size == (3 * 16, 2 * 16)   # six 16 x 16 cameras, 2 x 3 tiles
   assert os.path.getsize(os.path.join(out, "figures", f"{TASK}_heatmap.png")) > 1000
   with np.load(os.path.join(out, "introspection", f"{TASK}.npz")) as z:
-    assert z["seeds"].tolist() == [seed]
-    assert z["translation_index"].shape == (3, 2, 1, 3)   # T + 1 frames, 2 arms, 1 episode, xyz
+    assert z["seeds"].tolist() == [e["seed"] for e in episodes]
+    assert z["steps"].tolist() == [e["steps"] for e in episodes]
+    assert z["translation_index"].shape == (3, 2, 2, 3)   # T + 1 frames, 2 arms, 2 episodes, xyz
     assert "skill_weights" not in z.files                 # PerAct2 has no skill manager
 
 
