@@ -6,7 +6,8 @@
 For each task, seeds seed_offset, seed_offset + 1, ... are run in batches (variation = seed mod the
 number of variations) until `--episodes` successful demos exist; failed expert episodes are skipped
 and counted. The expert's success rate per task is printed and stored in the manifest. Already
-written episodes (same seed) are kept, so an interrupted run resumes where it stopped.
+written episodes (same seed) are kept, so an interrupted run resumes where it stopped (the stored
+success rate then counts the seeds of all runs).
 """
 from __future__ import annotations
 
@@ -69,11 +70,15 @@ def generate_task(task: str, episodes: int, out: str, image_size: int, batch_siz
       done_seeds.add(ep.seed)
       bar.update(1)
   bar.close()
-  rate = (tried - failed) / max(tried, 1)
-  manifest["expert_success_rate"] = {"tried": tried, "succeeded": tried - failed, "rate": rate}
-  demos.write_manifest(task_dir, manifest)
+  # The expert's success rate counts every seed tried for this dataset, over resumed runs too.
+  before = manifest.get("expert_success_rate") or {"tried": 0, "succeeded": 0}
+  total, succeeded = before["tried"] + tried, before["succeeded"] + tried - failed
+  rate = succeeded / max(total, 1)
+  if tried or "expert_success_rate" not in manifest:
+    manifest["expert_success_rate"] = {"tried": total, "succeeded": succeeded, "rate": rate}
+    demos.write_manifest(task_dir, manifest)
   info = demos.describe(manifest)
-  info.update(expert_success=rate, tried=tried, seconds=time.time() - start)
+  info.update(expert_success=rate, tried=total, seconds=time.time() - start)
   return info
 
 

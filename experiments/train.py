@@ -11,9 +11,9 @@
   --data     the demo root (`<data>/<task>/manifest.json`, written by experiments.generate_demos).
   --tasks    `all` (every task directory under --data) or a comma-separated list; default: the config's
              `data.tasks` (empty = all).
-  --lang     language embedding cache directory (`<lang>/<encoder>.npz`); if the cache is missing it is
-             built on the CPU with the text encoder from the instructions in the demo manifests and the
-             18 skill templates.
+  --lang     language embedding cache directory (`<lang>/<encoder>.npz`); a missing cache is built on
+             the CPU with the text encoder from the instructions in the demo manifests and the 18 skill
+             templates, and a cache that lacks some of them is extended.
   --out      the run directory (config.json, checkpoints/, metrics.jsonl); an existing run with the same
              config resumes from its latest checkpoint.
   --eval     after training, report the greedy-action accuracies on the training keyframes.
@@ -119,11 +119,18 @@ def manifest_instructions(data_dir: str, tasks) -> list[str]:
 
 
 def load_language(lang_dir: str, encoder: str, data_dir: str, tasks, width: int, max_len: int):
-    """The embedding cache at `lang_dir`, built on the CPU if it does not exist yet."""
+    """The embedding cache at `lang_dir` with every instruction of `tasks`' demos and the 18 skill
+    templates: built on the CPU if it does not exist, extended (re-encoded and rewritten atomically)
+    if it lacks some of them (e.g. a cache written by unimanual pretraining, then bimanual training)."""
     path = language.cache_path(lang_dir, encoder)
-    if not path.exists():
-        texts = manifest_instructions(data_dir, tasks) + list(language.SKILL_TEXTS)
-        print(f"building the language cache {path} ({len(texts)} texts, {encoder} on CPU)")
+    wanted = manifest_instructions(data_dir, tasks) + list(language.SKILL_TEXTS)
+    known = language.EmbeddingCache.load(path).texts if path.exists() else ()
+    missing = [t for t in dict.fromkeys(wanted) if t not in set(known)]
+    if missing:
+        texts = list(known) + missing
+        verb = "extending" if known else "building"
+        print(f"{verb} the language cache {path} ({len(missing)} new texts, {len(texts)} in all, "
+              f"{encoder} on CPU)")
         with jax.default_device(jax.devices("cpu")[0]):
             cache = language.EmbeddingCache.build(language.load_encoder(encoder), texts)
         cache.save(path)

@@ -156,3 +156,18 @@ def test_keyframe_discovery_recovers_expert_keyframes(task):
   assert len(found) == len(windows)
   for (first, last), k in zip(windows, found):
     assert first <= k <= last
+
+
+def test_resuming_a_complete_dataset_keeps_the_expert_success_rate(tiny_demo_root, tmp_path):
+  """generate_demos on a task that already has its demos tries no seed and keeps the stored rate."""
+  import shutil
+  from experiments import generate_demos
+  from conftest import TINY_DEMO_EPISODES, TINY_DEMO_IMAGE
+  task = "press_buttons"
+  shutil.copytree(os.path.join(tiny_demo_root, task), tmp_path / task)
+  before = demos.read_manifest(str(tmp_path / task))["expert_success_rate"]
+  assert before["tried"] >= TINY_DEMO_EPISODES
+  info = generate_demos.generate_task(task, TINY_DEMO_EPISODES, str(tmp_path), TINY_DEMO_IMAGE,
+                                      batch_size=TINY_DEMO_EPISODES)
+  assert demos.read_manifest(str(tmp_path / task))["expert_success_rate"] == before
+  assert info["tried"] == before["tried"] and info["expert_success"] == before["rate"]
