@@ -1,0 +1,127 @@
+"""Arm-relative layout of unimanual tasks (helpers shared by the files of this folder; no task here).
+
+A unimanual task is written once, for the RIGHT arm (base at y < 0, looking towards +y): positions,
+directions and yaws in the "layout frame" are those of the world when the right arm acts. For the
+LEFT arm the whole layout is turned by a half turn about the vertical line midway between the two arm
+bases (x = base x, y = 0), which maps the right arm's base pose exactly onto the left arm's. A half
+turn is a rigid motion (a mirror in y is not), so hinge directions, "left"/"right" as seen from the
+acting arm, and the arm's reach are all the same for both arms.
+
+Which arm a task is laid out for: `acting_arm(task)` = the attribute `task.acting_arm` when the env
+sets it, else the task config key "acting_arm" (None = "right"). Every task of this folder has that
+config key, so `envs.load(name, acting_arm="left", task={"acting_arm": "left"})` builds the left-arm
+version today (the env does not tell tasks its EnvConfig.acting_arm yet).
+
+Placement. Static fixtures (cabinet, grill, tap, targets) hang on two horizontal slide joints and one
+vertical hinge (`placement_joints`), set in `initialize` like push_box's target area: gravity acts
+along none of them, and heavy damping keeps a shove from moving a fixture more than millimetres.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs import robot
+
+# Top-down yaw (layout frame, see base.top_down_quat) at which the right arm's wrist sits mid-range
+# near the middle of the table (joint 7 ~ 0.8 rad); the yaw changes joint 7 one to one (opposite sign).
+NATURAL_YAW = np.pi / 2
+
+
+def acting_arm(task) -> str:
+  """The arm the task lays its scene out for ("right" / "left")."""
+  from_env = getattr(task, "acting_arm", None)
+  from_config = task.config.get("acting_arm")
+  for arm in (from_env, from_config):
+    if arm is not None and arm not in robot.ARMS:
+      raise ValueError(f"task {task.name!r}: acting_arm must be one of {robot.ARMS}, got {arm!r}")
+  if from_env is not None and from_config is not None and from_env != from_config:
+    raise ValueError(f"task {task.name!r}: config acting_arm={from_config!r} contradicts the env's "
+                     f"acting arm {from_env!r}")
+  return from_env or from_config or "right"
+
+
+@dataclasses.dataclass(frozen=True)
+class ArmFrame:
+  """Maps the layout frame (right-arm world) to the world frame of the acting arm."""
+  arm: str
+  centre: tuple[float, float]   # world xy of the point midway between the two arm bases
+
+  @property
+  def flip(self) -> bool:
+    return self.arm == "left"
+
+  def xy(self, p):
+    """Layout-frame xy (or xyz: z is kept) -> world."""
+    p = jnp.asarray(p)
+    if not self.flip:
+      return p
+    c = jnp.asarray(self.centre, p.dtype)
+    return p.at[..., :2].set(2 * c - p[..., :2])
+
+  def vec(self, v):
+    """Layout-frame direction (xy or xyz) -> world."""
+    v = jnp.asarray(v)
+    return v.at[..., :2].multiply(-1.0) if self.flip else v
+
+  def yaw(self, a):
+    """Layout-frame yaw -> world yaw."""
+    return a + jnp.pi if self.flip else a
+
+  def to_layout_yaw(self, a):
+    return a - jnp.pi if self.flip else a
+
+
+def arm_frame(task, bound) -> ArmFrame:
+  """The ArmFrame of a bound task; raises if the arm it is laid out for is removed from the scene."""
+  arm = acting_arm(task)
+  m = bound.model
+  hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{arm}_hand_geom")
+  if hand >= 0 and m.geom_contype[hand] == 0 and m.geom_conaffinity[hand] == 0:
+    raise ValueError(f"task {task.name!r} is laid out for the {arm} arm, but that arm is removed from "
+                     f"the scene: pass task={{'acting_arm': ...}} matching EnvConfig.acting_arm")
+  centre = np.asarray(bound.index.base_pos)[:, :2].mean(axis=0)
+  return ArmFrame(arm, (float(centre[0]), float(centre[1])))
+
+
+def wrap(angle):
+  return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
+
+
+def closest_equivalent_yaw(yaw, reference, period=jnp.pi):
+  """yaw + n * period closest to `reference` (grasps with symmetric fingers repeat every pi)."""
+  return reference + jnp.mod(yaw - reference + period / 2, period) - period / 2
+
+
+def rotz(angle):
+  c, s = jnp.cos(angle), jnp.sin(angle)
+  return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def frame_quat(approach, finger):
+  """Gripper orientation (wxyz) with TCP z along `approach` and the finger axis (TCP y) along
+  `finger` (made orthogonal to the approach)."""
+  z = approach / jnp.linalg.norm(approach)
+  y = finger - z * jnp.dot(finger, z)
+  y = y / jnp.linalg.norm(y)
+  x = jnp.cross(y, z)
+  return robot.mat_to_quat(jnp.stack([x, y, z], axis=1))
+
+
+def placement_joints(name: str, damping: float = 3000.0) -> str:
+  """MJCF of the x/y slide and yaw hinge joints of a fixture body named `name`."""
+  return (f'<joint name="{name}_x" type="slide" axis="1 0 0" damping="{damping:g}" armature="1"/>'
+          f'<joint name="{name}_y" type="slide" axis="0 1 0" damping="{damping:g}" armature="1"/>'
+          f'<joint name="{name}_yaw" type="hinge" axis="0 0 1" damping="{damping:g}" armature="1"/>')
+
+
+def placement_qpos(bound, name: str) -> tuple[int, int, int]:
+  return tuple(bound.joint_qpos(f"{name}_{j}") for j in ("x", "y", "yaw"))
+
+
+def set_placement(qpos, adr, xy, yaw):
+  """Writes a fixture's world xy and yaw into qpos (the body's XML position is the origin)."""
+  return qpos.at[adr[0]].set(xy[0]).at[adr[1]].set(xy[1]).at[adr[2]].set(yaw)

@@ -1,0 +1,474 @@
+"""Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
+sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons. (put_in_drawer, stack_blocks and drag_stick
+are parked as envs/tasks/unimanual/*.py.wip, their tests in tests/test_tasks_unimanual_wip.py.wip:
+their experts are below the 95% bar; see the issue notes.)
+
+Success conditions on hand-set states (so that they cannot hold by accident, and each variation checks
+its own object); the left-arm layout is the right-arm one turned by a half turn; scripted-expert,
+other-instruction-expert, no-op and random-keyframe episodes with physical plausibility checks; and
+the expert of one task with the LEFT arm acting.
+
+Each task has one module-scoped env (render=False) and ONE jitted episode runner with a fixed batch
+(every variation, `SEEDS` episodes each): the policy is picked by a traced index, the keyframe budget
+and the instruction shift are traced too, and a while-loop stops once every episode has succeeded. So a
+task compiles once (~1-2 min on 2 busy CPU cores). The fast tests run the no-op for 3 keyframes (it
+holds still) and the random policy for 10; the slow ones run both for the whole budget and the expert
+on 32 seeds per variation (repeated calls of the same compiled runner, no new batch size).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import envs
+from envs import robot
+from envs import rollout
+from envs import scene as scene_lib
+from envs.tasks.unimanual import _arm_frame
+
+T = scene_lib.TABLE_HEIGHT
+TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons")
+EXPERT, NOOP, RANDOM = 0, 1, 2
+SEEDS = 2                      # episodes per variation in a batch
+PENETRATION_TOL = 0.01         # deepest allowed overlap of two geoms in a keyframe state (m)
+FIXTURE_TOL = 0.01             # how far a fixture (chest, tap, grill, target, dustpan) may be shoved (m)
+
+
+# -------------------------------------------------------------------------------------------------
+# One jitted episode runner per task.
+
+def _episodes(env, rng, variations, mode, num_steps, shift):
+  """B episodes; returns final state, qpos before/after each keyframe [T+1, B, nq], steps, success.
+
+  Like rollout.rollout (episodes that succeeded stay frozen), but the policy is chosen by `mode`, the
+  budget `num_steps` is traced, the loop ends when all episodes succeeded, and the physics state of
+  every keyframe is kept. With `shift` != 0 the expert acts on the instruction of variation
+  (v + shift) % num_variations instead of the episode's own.
+  """
+  batch = variations.shape[0]
+  k_reset, k_policy = jax.random.split(rng)
+  state = jax.vmap(env.reset)(jax.random.split(k_reset, batch), variations)
+
+  def expert(env_, s, key):
+    v = (s.info["variation"] + shift) % env_.num_variations
+    return env_.task.expert_action(s.data, {**s.info, "variation": v}, s.info["step"])
+
+  policies = [expert, rollout.noop_policy, rollout.random_policy]
+
+  def policy(s, key):
+    return jax.lax.switch(mode, [functools.partial(p, env) for p in policies], s, key)
+
+  trace = jnp.zeros((env.episode_length + 1, batch, state.data.qpos.shape[-1]))
+  trace = trace.at[0].set(state.data.qpos)
+
+  def cond(carry):
+    t, state, _ = carry
+    return (t < num_steps) & ~jnp.all(state.metrics["success"])
+
+  def body(carry):
+    t, state, trace = carry
+    keys = jax.random.split(jax.random.fold_in(k_policy, t), batch)
+    new = jax.vmap(env.step)(state, jax.vmap(policy)(state, keys))
+    done = state.metrics["success"]
+    new = jax.tree.map(lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b),
+                       state, new)
+    return t + 1, new, trace.at[t + 1].set(new.data.qpos)
+
+  t, state, trace = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), state, trace))
+  return state, trace, t, state.metrics["success"]
+
+
+@dataclasses.dataclass
+class _Runner:
+  env: envs.Env
+  seeds: int = SEEDS
+
+  def __post_init__(self):
+    self._run = jax.jit(functools.partial(_episodes, self.env))
+    self.variations = np.repeat(np.arange(self.env.num_variations), self.seeds)
+
+  def __call__(self, mode, seed, num_steps=None, shift=0):
+    num_steps = self.env.episode_length if num_steps is None else num_steps
+    state, trace, t, success = self._run(jax.random.key(seed), jnp.asarray(self.variations, jnp.int32),
+                                         jnp.int32(mode), jnp.int32(num_steps), jnp.int32(shift))
+    return state, np.asarray(trace[:int(t) + 1]), np.asarray(success)
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def runner(request):
+  return _Runner(envs.load(request.param, render=False))
+
+
+@pytest.fixture(scope="module")
+def envs_by_task():
+  """Envs for the checks that need no physics (success functions, layouts): cheap to build."""
+  return {name: envs.load(name, render=False) for name in TASKS}
+
+
+# -------------------------------------------------------------------------------------------------
+# Physical plausibility of recorded keyframe states (CPU MuJoCo on the same model).
+
+def _fixture_qpos(m) -> list[int]:
+  """qpos addresses of the placement joints (x / y / yaw) of the task's fixtures."""
+  out = []
+  for j in range(m.njnt):
+    name = m.joint(j).name
+    if name.endswith(("_x", "_y", "_yaw")) and not name.startswith(("right_", "left_")):
+      out.append(int(m.jnt_qposadr[j]))
+  return out
+
+
+def check_plausible(env, trace, final_state):
+  """No NaN; no two geoms overlap by more than PENETRATION_TOL; fixtures stay where they were placed;
+  task bodies stay in the scene; nothing moves fast at the end."""
+  assert np.isfinite(trace).all(), "NaN/inf in qpos"
+  assert np.isfinite(np.asarray(final_state.data.qvel)).all(), "NaN/inf in qvel"
+  m = env.mj_model
+  d = mujoco.MjData(m)
+  worst, where = 0.0, None
+  task_bodies = [b for b in range(m.nbody) if not m.body(b).name.startswith(("right_", "left_", "world"))]
+  for q in trace.reshape(-1, m.nq):
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    if d.ncon and d.contact.dist[:d.ncon].min() < worst:
+      i = int(np.argmin(d.contact.dist[:d.ncon]))
+      worst = float(d.contact.dist[i])
+      where = (m.geom(d.contact.geom1[i]).name, m.geom(d.contact.geom2[i]).name)
+    pos = d.xpos[task_bodies]
+    assert (np.abs(pos[:, :2]) < 1.2).all() and (pos[:, 2] > 0.6).all() and (pos[:, 2] < 1.8).all(), (
+        f"a task body left the table: {pos}")
+  assert worst > -PENETRATION_TOL, f"geoms {where} overlap by {-worst:.4f} m"
+  fixture = _fixture_qpos(m)
+  shove = np.abs(trace[:, :, fixture] - trace[:1, :, fixture]).max()
+  assert shove < FIXTURE_TOL, f"a fixture was shoved by {shove:.4f} (m or rad)"
+  speed = np.abs(np.asarray(final_state.data.qvel)).max()
+  assert speed < 20.0, f"something moves at {speed:.1f} (m|rad)/s at the end"
+
+
+# -------------------------------------------------------------------------------------------------
+# Static description.
+
+def test_registered_with_reference_templates():
+  for name in TASKS:
+    assert name in envs.ALL_UNIMANUAL_TASKS
+    assert envs.REGISTRY[name].kind == "unimanual"
+  assert envs.instructions("open_drawer") == tuple(f"open the {d} drawer" for d in ("top", "middle", "bottom"))
+  assert envs.instructions("slide_block") == tuple(
+      f"slide the block to {c} target" for c in ("red", "green", "blue", "yellow"))
+  assert envs.instructions("sweep_to_dustpan") == ("sweep dirt to the tall dustpan",
+                                                   "sweep dirt to the short dustpan")
+  assert envs.instructions("meat_off_grill") == ("take the chicken off the grill", "take the steak off the grill")
+  assert envs.instructions("turn_tap") == ("turn left tap", "turn right tap")
+  buttons = envs.instructions("push_buttons")
+  assert len(buttons) == 15 and buttons[0] == "push the red button"
+  assert "push the blue button, then the red button, then the green button" in buttons
+
+
+# -------------------------------------------------------------------------------------------------
+# Hand-set states.
+
+def _initial(env, variation=0, seed=0):
+  """CPU MjData of a reset-like state: arms at home (the parked one parked), objects placed."""
+  m = env.mj_model
+  qpos = np.array(m.qpos0, np.float32)
+  qpos[env.index.arm_qpos_adr.ravel()] = np.tile(robot.HOME_Q, 2)
+  qpos, _ = env.task.initialize(jax.random.key(seed), jnp.asarray(qpos), jnp.int32(variation))
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(qpos)
+  d.qpos[env.index.arm_qpos_adr[1 - env.acting_arm]] = robot.PARK_Q
+  mujoco.mj_forward(m, d)
+  return d
+
+
+def _success(env, d, variation, held=(-1, -1), task_state=None):
+  m = env.mj_model
+  mujoco.mj_forward(m, d)
+  info = {"variation": jnp.int32(variation), "held": jnp.asarray(held, jnp.int32),
+          "task": task_state or {}, "step": jnp.int32(0)}
+  return bool(jax.jit(env.task.success)(mjx.put_data(m, d), info))
+
+
+def _set_free(env, d, body, pos, quat=(1.0, 0.0, 0.0, 0.0)):
+  adr = env.task.bound.free_qpos(body)
+  d.qpos[adr:adr + 7] = np.concatenate([pos, quat])
+
+
+def test_open_drawer_success_needs_the_named_drawer_out(envs_by_task):
+  env = envs_by_task["open_drawer"]
+  adr = [env.task.bound.joint_qpos(f"drawer_{n}_slide") for n in ("top", "middle", "bottom")]
+  threshold = env.task.config["open_threshold"]
+  for v in range(3):
+    d = _initial(env, v)
+    assert not _success(env, d, v), "all drawers closed"
+    for other in range(3):
+      d.qpos[adr] = 0.0
+      d.qpos[adr[other]] = 0.18
+      assert _success(env, d, v) == (other == v), f"variation {v}, drawer {other} open"
+    d.qpos[adr] = 0.18
+    d.qpos[adr[v]] = threshold - 0.02
+    assert not _success(env, d, v), "the named drawer only ajar, all others open"
+    d.qpos[adr[v]] = threshold + 0.005
+    assert _success(env, d, v)
+
+
+def test_slide_block_success_needs_the_block_on_the_named_target(envs_by_task):
+  env = envs_by_task["slide_block"]
+  task = env.task
+  z = T + task.config["block_half_height"]
+  half = task.config["success_half"]
+  for v in range(4):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "the block starts off every target"
+    targets = [d.geom_xpos[int(g)].copy() for g in task._target_geom]
+    for t, centre in enumerate(targets):
+      _set_free(env, d, "block", [centre[0], centre[1], z])
+      assert _success(env, d, v) == (t == v), f"variation {v}: block on target {t}"
+    centre = targets[v]
+    rot = d.geom_xmat[int(task._target_geom[v])].reshape(3, 3)
+    _set_free(env, d, "block", centre + rot @ np.array([half + 0.01, 0.0, 0.0]) + [0, 0, z - centre[2]])
+    assert not _success(env, d, v), "block centre just beyond the success area"
+    _set_free(env, d, "block", centre + rot @ np.array([half - 0.01, half - 0.01, 0.0]) + [0, 0, z - centre[2]])
+    assert _success(env, d, v), "block centre inside the area, near its corner"
+    _set_free(env, d, "block", [centre[0], centre[1], z + 0.08])
+    assert not _success(env, d, v), "block held above the target"
+
+
+def test_sweep_success_needs_all_dirt_in_the_named_pan(envs_by_task):
+  env = envs_by_task["sweep_to_dustpan"]
+  task = env.task
+  r = task.config["dirt_radius"]
+  names = task.dirt_names()
+  for v in range(2):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "dirt starts outside both pans"
+    pans = [d.xpos[int(p)].copy() for p in task._pan]
+    rots = [d.xmat[int(p)].reshape(3, 3).copy() for p in task._pan]
+    spots = [np.array([x, y, 0.0]) for x, y in ((0.0, 0.0), (0.03, 0.05), (0.03, -0.05), (-0.03, 0.06),
+                                                (-0.04, -0.07))]
+
+    def put(pan, count=len(names), dz=0.0):
+      for i, n in enumerate(names):
+        local = spots[i] if i < count else np.array([-0.15, 0.0, 0.0])   # outside, at the mouth
+        _set_free(env, d, n, pans[pan] + rots[pan] @ local + [0, 0, r + dz])
+
+    for p in range(2):
+      put(p)
+      assert _success(env, d, v) == (p == v), f"variation {v}: all dirt in pan {p}"
+    put(v, count=len(names) - 1)
+    assert not _success(env, d, v), "one piece left outside the pan"
+    put(v, dz=0.1)
+    assert not _success(env, d, v), "dirt above the pan, not in it"
+
+
+def test_meat_success_needs_the_named_meat_on_the_table_released(envs_by_task):
+  env = envs_by_task["meat_off_grill"]
+  task = env.task
+  heights = {"chicken": 0.02, "steak": 0.012}
+  for v, meat in enumerate(("chicken", "steak")):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "both meats start on the grill"
+    grill = d.xpos[task.bound.body("grill")]
+    off = np.array([grill[0], grill[1] - 0.25, T + heights[meat]])
+    _set_free(env, d, meat, off)
+    assert _success(env, d, v), "on the table in front of the grill"
+    assert not _success(env, d, v, held=(v, -1)), "still held by the (right) gripper"
+    assert not _success(env, d, v, held=(-1, v)), "still held by the other gripper"
+    assert _success(env, d, v, held=(1 - v, -1)), "holding the other meat does not matter"
+    _set_free(env, d, meat, off + [0, 0, 0.1])
+    assert not _success(env, d, v), "lifted off the grill but in the air"
+    _set_free(env, d, meat, [off[0], off[1], 0.02])
+    assert not _success(env, d, v), "fallen to the floor"
+    d = _initial(env, v, seed=v)
+    other = ("chicken", "steak")[1 - v]
+    _set_free(env, d, other, [grill[0], grill[1] - 0.25, T + heights[other]])
+    assert not _success(env, d, v), "the other meat off the grill, the named one still on it"
+
+
+def test_turn_tap_success_needs_the_named_tap_turned(envs_by_task):
+  env = envs_by_task["turn_tap"]
+  adr = [env.task.bound.joint_qpos(f"tap_{t}_hinge") for t in ("left", "right")]
+  threshold = env.task.config["turn_threshold"]
+  for v in range(2):
+    d = _initial(env, v)
+    assert not _success(env, d, v), "taps start closed"
+    d.qpos[adr[1 - v]] = 1.6
+    assert not _success(env, d, v), "the other tap turned"
+    d.qpos[adr[v]] = threshold - 0.1
+    assert not _success(env, d, v), "the named tap turned only part of the way"
+    d.qpos[adr[v]] = threshold + 0.05
+    assert _success(env, d, v)
+
+
+def test_push_buttons_success_needs_the_named_sequence_in_order(envs_by_task):
+  env = envs_by_task["push_buttons"]
+  task = env.task
+  from envs.tasks.unimanual import push_buttons as mod
+  d = _initial(env, 0)
+  assert not np.asarray(task.pressed_now(mjx.put_data(env.mj_model, d))).any(), "caps start up"
+  d.qpos[int(task._press_adr[1])] = -(task.config["press_threshold"] + 0.002)
+  np.testing.assert_array_equal(task.pressed_now(mjx.put_data(env.mj_model, d)), [False, True, False])
+
+  def first(times):
+    return {"first": jnp.asarray(times, jnp.int32)}
+
+  d = _initial(env, 0)
+  for v, seq in enumerate(mod.SEQUENCES):
+    times = -np.ones(3, np.int32)
+    assert not _success(env, d, v, task_state=first(times)), f"variation {v}: nothing pressed"
+    times[list(seq)] = np.arange(1, len(seq) + 1)
+    assert _success(env, d, v, task_state=first(times)), f"variation {v}: {seq} in order"
+    if len(seq) < 3:
+      extra = times.copy()
+      extra[[i for i in range(3) if i not in seq][0]] = 7
+      assert not _success(env, d, v, task_state=first(extra)), f"variation {v}: an unnamed button too"
+    if len(seq) >= 2:
+      swapped = times.copy()
+      swapped[[seq[0], seq[1]]] = swapped[[seq[1], seq[0]]]
+      assert not _success(env, d, v, task_state=first(swapped)), f"variation {v}: wrong order"
+      together = times.copy()
+      together[seq[1]] = together[seq[0]]
+      assert not _success(env, d, v, task_state=first(together)), f"variation {v}: in one keyframe"
+      short = times.copy()
+      short[seq[-1]] = -1
+      assert not _success(env, d, v, task_state=first(short)), f"variation {v}: the last one missing"
+
+
+# -------------------------------------------------------------------------------------------------
+# Layout: randomised, within the acting arm's reach, and the left arm's layout is the right arm's
+# turned by a half turn about the vertical midway between the arm bases.
+
+@pytest.mark.parametrize("name", TASKS)
+def test_placement_is_random_and_the_left_layout_is_a_half_turn(name, envs_by_task):
+  right = envs_by_task[name]
+  left = envs.load(name, render=False, acting_arm="left", task={"acting_arm": "left"})
+  m = right.mj_model
+  bodies = [b for b in range(m.nbody) if not m.body(b).name.startswith(("right_", "left_", "world"))]
+  centre = np.asarray(right.index.base_pos)[:, :2].mean(axis=0)
+  seen = []
+  for seed in range(4):
+    d_r, d_l = _initial(right, 0, seed), _initial(left, 0, seed)
+    pos_r, pos_l = d_r.xpos[bodies], d_l.xpos[bodies]
+    turned = pos_r.copy()
+    turned[:, :2] = 2 * centre - pos_r[:, :2]
+    np.testing.assert_allclose(pos_l, turned, atol=1e-5)
+    # The right arm's layout stays on its side of the table and within its reach.
+    assert (pos_r[:, 1] < 0.45).all() and (np.abs(pos_r[:, 0] - 0.2) < 0.45).all()
+    seen.append(pos_r)
+  assert np.ptp(np.stack(seen)[:, :, :2], axis=0).max() > 0.02, "placement should change with the seed"
+
+
+def test_acting_arm_config_is_checked():
+  task = envs.REGISTRY["turn_tap"](acting_arm="left")
+  task.acting_arm = "right"     # what an env that tells tasks its acting arm would set
+  with pytest.raises(ValueError, match="contradicts"):
+    _arm_frame.acting_arm(task)
+  with pytest.raises(ValueError, match="acting_arm must be one of"):
+    _arm_frame.acting_arm(envs.REGISTRY["turn_tap"](acting_arm="middle"))
+  with pytest.raises(ValueError, match="laid out for the right arm, but that arm is removed"):
+    envs.load("turn_tap", render=False, acting_arm="left", parked_arm="removed")
+
+
+# -------------------------------------------------------------------------------------------------
+# Episodes.
+
+def _other_variation_done(env, state, other):
+  """bool [B]: the expert of variation `other` did its job (for the wrong-instruction test)."""
+  task, d = env.task, state.data
+  idx = np.arange(other.shape[0])
+  if env.name == "open_drawer":
+    return np.asarray(jax.vmap(task.opening)(d))[idx, other] >= task.config["open_threshold"]
+  if env.name == "slide_block":
+    return np.asarray(jax.vmap(task.block_in_target)(d))[idx, other]
+  if env.name == "sweep_to_dustpan":
+    return np.asarray(jax.vmap(task.dirt_in_pan)(d))[idx, other].all(axis=-1)
+  if env.name == "meat_off_grill":
+    z = np.asarray(d.xpos[:, task._meat, 2])[idx, other]
+    return z < T + task.config["max_height"]
+  if env.name == "turn_tap":
+    return np.asarray(jax.vmap(task.angles)(d))[idx, other] >= task.config["turn_threshold"]
+  # The other tasks: the other variation's own success condition holds.
+  info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
+  return np.asarray(jax.vmap(task.success)(d, info))
+
+
+def test_expert_succeeds(runner):
+  env = runner.env
+  state, trace, success = runner(EXPERT, seed=0)
+  print(f"\n{env.name}: expert {success.mean():.0%} of {success.size}, keyframes {trace.shape[0] - 1}")
+  assert success.mean() >= 0.95, f"expert succeeded on {success.mean():.0%}: {success}"
+  assert trace.shape[0] - 1 <= env.task.num_expert_steps
+  check_plausible(env, trace, state)
+
+
+def test_expert_for_another_instruction_fails(runner):
+  """The expert for variation v+1 does its job (opens that drawer, ...), and episode v fails."""
+  env = runner.env
+  state, trace, success = runner(EXPERT, seed=1, num_steps=env.task.num_expert_steps, shift=1)
+  assert not success.any(), f"{env.name}: the other instruction's expert succeeded: {success}"
+  other = (np.asarray(state.info["variation"]) + 1) % env.num_variations
+  done = _other_variation_done(env, state, other)
+  assert done.mean() >= 0.95, f"{env.name}: the other variation's goal was reached in {done.mean():.0%}"
+  check_plausible(env, trace, state)
+
+
+def _noop(runner, num_steps, seed=2):
+  state, trace, success = runner(NOOP, seed=seed, num_steps=num_steps)
+  assert trace.shape[0] - 1 == num_steps
+  assert not success.any()
+  check_plausible(runner.env, trace, state)
+  arm = runner.env.index.arm_qpos_adr[runner.env.acting_arm]
+  np.testing.assert_allclose(trace[-1][:, arm], np.tile(robot.HOME_Q, (trace.shape[1], 1)), atol=0.02)
+
+
+def _random(runner, num_steps, seed=3):
+  state, trace, success = runner(RANDOM, seed=seed, num_steps=num_steps)
+  print(f"\n{runner.env.name}: random {success.mean():.0%} of {success.size} in {num_steps} keyframes")
+  assert success.mean() < 0.05
+  assert np.isfinite(trace).all()
+  return success
+
+
+def test_noop_never_succeeds(runner):
+  _noop(runner, num_steps=3)
+
+
+def test_random_keyframes_fail(runner):
+  _random(runner, num_steps=10)
+
+
+@pytest.mark.slow
+def test_noop_and_random_whole_budget(runner):
+  _noop(runner, num_steps=runner.env.episode_length)
+  results = [_random(runner, num_steps=runner.env.episode_length, seed=100 + i) for i in range(2)]
+  assert np.concatenate(results).mean() < 0.05
+
+
+@pytest.mark.slow
+def test_expert_32_seeds_per_variation(runner):
+  env = runner.env
+  calls = 32 // runner.seeds
+  success = np.stack([runner(EXPERT, seed=1000 + i)[2] for i in range(calls)])   # [calls, B]
+  per_variation = success.reshape(calls, env.num_variations, runner.seeds).mean(axis=(0, 2))
+  print(f"\n{env.name}: expert success per variation over 32 seeds: {per_variation}")
+  assert (per_variation >= 0.95).all()
+
+
+def test_left_arm_expert_succeeds():
+  """With acting_arm='left' the layout turns round and the expert drives the left arm."""
+  env = envs.load("turn_tap", render=False, acting_arm="left", task={"acting_arm": "left"})
+  assert env.acting_arm == 1
+  left_runner = _Runner(env)
+  state, trace, success = left_runner(EXPERT, seed=5)
+  assert success.all(), success
+  check_plausible(env, trace, state)
+  # The left arm did it: the right one stayed parked.
+  np.testing.assert_allclose(trace[-1][:, env.index.arm_qpos_adr[0]],
+                             np.tile(robot.PARK_Q, (trace.shape[1], 1)), atol=0.02)
+  np.testing.assert_array_equal(state.info["held"][:, 0], -1)
