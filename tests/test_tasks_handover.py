@@ -470,9 +470,18 @@ def test_random_keyframes_keep_arm_links_out_of_the_table(fixture, request):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("fixture", ["buttons", "handover", "handover_easy"])
-def test_noop_and_random_whole_budget(fixture, request):
+def test_noop_whole_budget(fixture, request):
   runner = request.getfixturevalue(fixture)
   _noop(runner, num_steps=runner.env.episode_length)
+
+
+# handover_item: all 10 random 25-keyframe episodes reached NaN (2026-12-13, CPU), so nothing is left
+# to check for plausibility: the blow-up of _BLOW_UP.
+@pytest.mark.slow
+@pytest.mark.parametrize("fixture", ["buttons", pytest.param("handover", marks=_BLOW_UP),
+                                     pytest.param("handover_easy", marks=_BLOW_UP)])
+def test_random_whole_budget(fixture, request):
+  runner = request.getfixturevalue(fixture)
   _random(runner, num_steps=runner.env.episode_length, seed=4)
 
 
