@@ -490,9 +490,12 @@ def test_random_whole_budget(fixture, request):
 def test_expert_32_seeds_per_variation(fixture, request):
   runner = request.getfixturevalue(fixture)
   env = runner.env
-  variations = np.repeat(np.arange(env.num_variations), 32)
-  state, trace, success = runner(EXPERT, seed=10, variations=variations)   # compiles a 2nd batch size
-  per_variation = success.reshape(env.num_variations, 32).mean(axis=1)
-  print(f"\n{env.name}: expert success per variation {per_variation}")
+  # Repeated calls of the runner's own compiled batch (a 160-env batch took > 30 min on the CI CPU).
+  calls = 32 // runner.seeds
+  results = [runner(EXPERT, seed=10 + i) for i in range(calls)]
+  success = np.stack([r[2] for r in results])                                  # [calls, B]
+  per_variation = success.reshape(calls, env.num_variations, runner.seeds).mean(axis=(0, 2))
+  print(f"\n{env.name}: expert success per variation over 32 seeds {per_variation}")
   assert (per_variation >= 0.95).all()
-  check_plausible(env, trace[:, :8], np.asarray(state.data.qvel))
+  state, trace, _ = results[0]
+  check_plausible(env, trace, np.asarray(state.data.qvel))
