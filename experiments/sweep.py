@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib.util
 import io
 import json
 import os
@@ -73,27 +72,8 @@ def point_name(overrides: dict, short: bool = True) -> str:
 
 
 def load_sweeps(config_spec: str) -> dict:
-    """{name: [override dict, ...]} of a config file: `sweeps(variant)`, else {'default':
-    sweep(variant)}, else {}."""
-    path, _, variant = config_spec.partition(":")
-    variant = variant or "small"
-    if not os.path.isfile(path):
-        raise ValueError(f"--config: no config file {path!r} (expected path.py[:variant])")
-    name = "_sweep_config_" + re.sub(r"\W", "_", os.path.splitext(os.path.basename(path))[0])
-    module_spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    if hasattr(module, "sweeps"):
-        out = module.sweeps(variant)
-    elif hasattr(module, "sweep"):
-        out = {"default": module.sweep(variant)}
-    else:
-        return {}
-    if not isinstance(out, dict) or not all(
-            isinstance(rows, (list, tuple)) and all(isinstance(r, dict) for r in rows)
-            for rows in out.values()):
-        raise ValueError(f"{path}: sweeps must be {{name: [override dict, ...]}}, got {out!r}")
-    return {k: [dict(r) for r in rows] for k, rows in out.items()}
+    """{name: [override dict, ...]} of a config file (`common.load_sweeps`)."""
+    return common.load_sweeps(config_spec)
 
 
 def load_sweep(config_spec: str, sweep: str) -> list[dict]:
