@@ -86,10 +86,12 @@ def test_model_policy_in_the_loop():
   assert [r.variation for r in records] == [s % nv for s in evaluation.evaluation_seeds(3)]
 
 
+# press_buttons has the smallest geometric tolerance (a fingertip on a 26 mm cap); every task is
+# measured by benchmarks/task_success.py (the "discretised expert" column).
 @pytest.mark.slow
-@pytest.mark.parametrize("task", envs.ALL_BIMANUAL_TASKS)
+@pytest.mark.parametrize("task", ["press_buttons", "lift_ball"])
 def test_discretized_expert_replay_succeeds(task):
-  """The expert's keyframes through the policy's discretisation (V=100) still solve every task."""
+  """The expert's keyframes through the policy's discretisation (V=100) still solve the task."""
   env = envs.load(task, render=False)
   policy = evaluation.discretized_expert_policy(SPEC)
   n = max(4, env.num_variations)

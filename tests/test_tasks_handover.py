@@ -6,8 +6,8 @@ fixed batch size: the policy is picked by a traced index (expert, no-op, random;
 pointed at another variation's instruction), the keyframe budget is traced too, and a while-loop stops
 once every episode of the batch has succeeded. So each task compiles once (~30-70 s on 2 CPU cores) and
 the runs are short. The fast tests run the no-op for 3 keyframes (it holds still: later keyframes
-change nothing) and the random policy for 10; the slow tests run both for the whole budget (25) and the
-expert on 32 seeds per variation.
+change nothing) and the random policy for 10. The 32-seed expert bar and whole-budget episodes are
+measured by benchmarks/task_success.py.
 """
 from __future__ import annotations
 
@@ -468,34 +468,5 @@ def test_random_keyframes_keep_arm_links_out_of_the_table(fixture, request):
   assert deepest > -PENETRATION_TOL, f"{where[0]} reaches {-deepest:.4f} m into the table"
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("fixture", ["buttons", "handover", "handover_easy"])
-def test_noop_whole_budget(fixture, request):
-  runner = request.getfixturevalue(fixture)
-  _noop(runner, num_steps=runner.env.episode_length)
-
-
-# handover_item: all 10 random 25-keyframe episodes reached NaN (2026-12-13, CPU), so nothing is left
-# to check for plausibility: the blow-up of _BLOW_UP.
-@pytest.mark.slow
-@pytest.mark.parametrize("fixture", ["buttons", pytest.param("handover", marks=_BLOW_UP),
-                                     pytest.param("handover_easy", marks=_BLOW_UP)])
-def test_random_whole_budget(fixture, request):
-  runner = request.getfixturevalue(fixture)
-  _random(runner, num_steps=runner.env.episode_length, seed=4)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("fixture", ["buttons", "handover", "handover_easy"])
-def test_expert_32_seeds_per_variation(fixture, request):
-  runner = request.getfixturevalue(fixture)
-  env = runner.env
-  # Repeated calls of the runner's own compiled batch (a 160-env batch took > 30 min on the CI CPU).
-  calls = 32 // runner.seeds
-  results = [runner(EXPERT, seed=10 + i) for i in range(calls)]
-  success = np.stack([r[2] for r in results])                                  # [calls, B]
-  per_variation = success.reshape(calls, env.num_variations, runner.seeds).mean(axis=(0, 2))
-  print(f"\n{env.name}: expert success per variation over 32 seeds {per_variation}")
-  assert (per_variation >= 0.95).all()
-  state, trace, _ = results[0]
-  check_plausible(env, trace, np.asarray(state.data.qvel))
+# The 32-seeds-per-variation expert bar and whole-budget no-op / random episodes are measured by
+# benchmarks/task_success.py (figures in benchmarks/RESULTS.md), not here.

@@ -1,0 +1,123 @@
+"""The task suites' bars: scripted expert, no-op and random-keyframe success per task and variation.
+
+    python -m benchmarks.task_success [--tasks bimanual|unimanual|all|name,name] [--seeds 32]
+                                      [--batch-size 64] [--json out.json]
+
+For every task, one compiled rollout (render off, the task's own scene defaults) runs, for each
+variation, `--seeds` episodes of the expert, of the expert's keyframes through the policy's action
+discretisation (V=100 voxels, 5-degree bins: what a perfect learned policy could output), of the
+no-op (hold still) and of the random-keyframe policy, each over the whole episode budget; the policy is picked per episode (`rollout.switch_policy`)
+so a task compiles once. Seeds are 0..seeds-1 per variation (episode keys from `demos.episode_keys`,
+the same as demo generation). Prints a Markdown table and whether each task meets the bars of the
+task issues (expert and discretised expert >= 95% on every variation, no-op 0%, random < 5%); `--json` also writes the numbers.
+
+The unit tests run the same policies on a few seeds; this is where the full 32 seeds per variation are
+reported (benchmarks/RESULTS.md).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from anybimanual_jax import evaluation
+from envs import demos
+from envs import rollout
+
+EXPERT, DISCRETIZED, NOOP, RANDOM = 0, 1, 2, 3
+POLICIES = ("expert", "discretized", "noop", "random")
+EXPERT_BAR, RANDOM_BAR = 0.95, 0.05
+
+
+def parse_tasks(spec: str) -> list[str]:
+  if spec == "bimanual":
+    return list(envs.ALL_BIMANUAL_TASKS)
+  if spec == "unimanual":
+    return list(envs.ALL_UNIMANUAL_TASKS)
+  if spec == "all":
+    return list(envs.ALL_BIMANUAL_TASKS) + list(envs.ALL_UNIMANUAL_TASKS)
+  names = [n for n in spec.split(",") if n]
+  unknown = [n for n in names if n not in envs.REGISTRY]
+  if unknown:
+    raise ValueError(f"--tasks: unknown task(s) {unknown}; known: {sorted(envs.REGISTRY)}")
+  return names
+
+
+def measure_task(task: str, seeds: int, batch_size: int) -> dict:
+  """{policy: success rate per variation [V]} plus timings, over `seeds` seeds per variation."""
+  env = envs.load(task, render=False)
+  policy = rollout.switch_policy((rollout.expert_policy,
+                                  evaluation.discretized_expert_policy(evaluation.VoxelSpec()),
+                                  rollout.noop_policy, rollout.random_policy))
+  run = jax.jit(lambda keys, variations, index: rollout.rollout(
+      env, policy, keys, variations, policy_index=index)["success"])
+  # Every (policy, variation, seed) episode, in fixed-size batches (the last one padded).
+  jobs = [(p, v, s) for p in range(len(POLICIES)) for v in range(env.num_variations) for s in range(seeds)]
+  batch_size = min(batch_size, len(jobs))
+  success = np.zeros(len(jobs), bool)
+  t0, compile_s = time.perf_counter(), None
+  for start in range(0, len(jobs), batch_size):
+    chunk = jobs[start:start + batch_size]
+    padded = chunk + [chunk[-1]] * (batch_size - len(chunk))
+    p, v, s = (np.asarray(x, np.int32) for x in zip(*padded))
+    # The episode key depends on (variation, seed) only: the three policies see the same scenes.
+    keys = demos.episode_keys((v * 100_000 + s).tolist())
+    out = np.asarray(run(keys, jnp.asarray(v), jnp.asarray(p)))
+    success[start:start + len(chunk)] = out[:len(chunk)]
+    if compile_s is None:
+      compile_s = time.perf_counter() - t0
+  seconds = time.perf_counter() - t0
+  rates = success.reshape(len(POLICIES), env.num_variations, seeds).mean(axis=-1)
+  result = {"task": task, "seeds_per_variation": seeds, "variations": env.num_variations,
+            "episodes": len(jobs), "seconds": seconds, "first_batch_s": compile_s}
+  for i, name in enumerate(POLICIES):
+    result[name] = rates[i].tolist()
+  result["meets_bars"] = bool((rates[EXPERT] >= EXPERT_BAR).all()
+                              and (rates[DISCRETIZED] >= EXPERT_BAR).all() and (rates[NOOP] == 0).all()
+                              and rates[RANDOM].mean() < RANDOM_BAR)
+  return result
+
+
+def _fmt(rates: list[float]) -> str:
+  if len(rates) == 1:
+    return f"{rates[0]:.0%}"
+  return f"min {min(rates):.0%} / mean {np.mean(rates):.0%}"
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--tasks", default="all", help="bimanual, unimanual, all, or names (comma-separated)")
+  parser.add_argument("--seeds", type=int, default=32, help="episodes per variation and policy")
+  parser.add_argument("--batch-size", type=int, default=64)
+  parser.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+  args = parser.parse_args(argv)
+  if args.seeds < 1 or args.batch_size < 1:
+    parser.error("--seeds and --batch-size must be >= 1")
+  tasks = parse_tasks(args.tasks)
+  dev = jax.devices()[0]
+  print(f"device: {dev.platform} {dev.device_kind}; {args.seeds} seeds per variation and policy, "
+        f"whole episode budget, batch {args.batch_size}\n")
+  print("| task | variations | expert (per variation) | discretised expert | no-op | random | bars met | seconds |")
+  print("|---|---:|---|---|---:|---:|:---:|---:|")
+  results = []
+  for task in tasks:
+    r = measure_task(task, args.seeds, args.batch_size)
+    results.append(r)
+    print(f"| {task} | {r['variations']} | {_fmt(r['expert'])} | {_fmt(r['discretized'])} | {np.mean(r['noop']):.0%} | "
+          f"{np.mean(r['random']):.0%} | {'yes' if r['meets_bars'] else 'NO'} | {r['seconds']:.0f} |",
+          flush=True)
+  if args.json:
+    tmp = args.json + ".tmp"
+    with open(tmp, "w") as f:
+      json.dump({"device": f"{dev.platform} {dev.device_kind}", "results": results}, f, indent=1)
+    os.replace(tmp, args.json)
+
+
+if __name__ == "__main__":
+  main()
