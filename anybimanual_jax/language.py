@@ -528,6 +528,18 @@ class EmbeddingCache:
         return cls(encoder.encoder_id, int(encoder.width), int(encoder.max_len), texts,
                    tokens.astype(dtype), mask.astype(bool), pooled.astype(np.float32))
 
+    def extended(self, encoder: TextEncoder, texts: Sequence[str]) -> "EmbeddingCache":
+        """This cache plus those of ``texts`` it lacks, encoded with ``encoder`` (which must be the
+        cache's encoder: same id, width and length); the entries already cached are kept unchanged."""
+        missing = tuple(t for t in dict.fromkeys(texts) if t not in self._index)
+        if not missing:
+            return self
+        self.check(encoder_id=encoder.encoder_id, width=int(encoder.width), max_len=int(encoder.max_len))
+        new = EmbeddingCache.build(encoder, missing, dtype=str(self.tokens.dtype))
+        return EmbeddingCache(self.encoder_id, self.width, self.max_len, self.texts + new.texts,
+                              np.concatenate([self.tokens, new.tokens]), np.concatenate([self.mask, new.mask]),
+                              np.concatenate([self.pooled, new.pooled]))
+
     def save(self, path: str | os.PathLike) -> pathlib.Path:
         """Writes ``path`` (.npz) then its manifest ``path.with_suffix('.json')``, each atomically."""
         path = pathlib.Path(path)

@@ -13,7 +13,7 @@
              `data.tasks` (empty = all).
   --lang     language embedding cache directory (`<lang>/<encoder>.npz`); a missing cache is built on
              the CPU with the text encoder from the instructions in the demo manifests and the 18 skill
-             templates, and a cache that lacks some of them is extended.
+             templates; a cache that lacks some the run needs is extended (only those are encoded).
   --out      the run directory (config.json, checkpoints/, metrics.jsonl); an existing run with the same
              config resumes from its latest checkpoint.
   --eval     after training, report the greedy-action accuracies on the training keyframes.
@@ -118,22 +118,29 @@ def manifest_instructions(data_dir: str, tasks) -> list[str]:
     return list(dict.fromkeys(texts))
 
 
-def load_language(lang_dir: str, encoder: str, data_dir: str, tasks, width: int, max_len: int):
-    """The embedding cache at `lang_dir` with every instruction of `tasks`' demos and the 18 skill
-    templates: built on the CPU if it does not exist, extended (re-encoded and rewritten atomically)
-    if it lacks some of them (e.g. a cache written by unimanual pretraining, then bimanual training)."""
+def load_language(lang_dir: str, encoder: str, data_dir: str, tasks, width: int, max_len: int,
+                  skill_texts=()):
+    """The embedding cache at `lang_dir`, with every instruction of `tasks`' demos and `skill_texts`.
+
+    A missing cache is built on the CPU (with all 18 skill templates, for any later kind); a cache that
+    lacks some of the texts (e.g. one written by unimanual pretraining, then bimanual training) is
+    extended: only the missing texts are encoded, the cached ones are kept, and it is rewritten
+    atomically. Extending needs the cache's own encoder (checked)."""
     path = language.cache_path(lang_dir, encoder)
-    wanted = manifest_instructions(data_dir, tasks) + list(language.SKILL_TEXTS)
-    known = language.EmbeddingCache.load(path).texts if path.exists() else ()
-    missing = [t for t in dict.fromkeys(wanted) if t not in set(known)]
-    if missing:
-        texts = list(known) + missing
-        verb = "extending" if known else "building"
-        print(f"{verb} the language cache {path} ({len(missing)} new texts, {len(texts)} in all, "
-              f"{encoder} on CPU)")
+    wanted = manifest_instructions(data_dir, tasks) + list(skill_texts or ())
+    if not path.exists():
+        texts = list(dict.fromkeys(wanted + list(language.SKILL_TEXTS)))
+        print(f"building the language cache {path} ({len(texts)} texts, {encoder} on CPU)")
         with jax.default_device(jax.devices("cpu")[0]):
-            cache = language.EmbeddingCache.build(language.load_encoder(encoder), texts)
-        cache.save(path)
+            language.EmbeddingCache.build(language.load_encoder(encoder), texts).save(path)
+    else:
+        cache = language.EmbeddingCache.load(path)
+        missing = [t for t in dict.fromkeys(wanted) if t not in set(cache.texts)]
+        if missing:
+            print(f"extending the language cache {path} ({len(missing)} new texts, "
+                  f"{len(cache.texts) + len(missing)} in all, {encoder} on CPU)")
+            with jax.default_device(jax.devices("cpu")[0]):
+                cache.extended(language.load_encoder(encoder), missing).save(path)
     cache = language.EmbeddingCache.load(path)
     if (cache.width, cache.max_len) != (width, max_len):
         raise ValueError(f"language cache {path} has tokens {cache.max_len} x {cache.width} but the "
@@ -157,7 +164,7 @@ def make_config(spec: str, overrides, init_from=None, freeze_backbone: bool = Fa
 def load_buffer(config, data_dir: str, tasks, lang_dir: str, encoder: str):
     """The on-device demo buffer of `tasks` under `data_dir` (with the kind's skill bank)."""
     cache = load_language(lang_dir, encoder, data_dir, tasks, config.model.lang_dim,
-                          config.model.lang_len)
+                          config.model.lang_len, skill_texts=train_lib.skill_texts(config))
     start = time.perf_counter()
     limit = config.data.max_episodes or None
     datasets = {t: demos.load_task(os.path.join(data_dir, t), max_episodes=limit) for t in tasks}

@@ -363,6 +363,16 @@ def test_cli_builds_missing_language_cache(tiny_demo_root, tmp_path):
                                atol=1e-6)
     with pytest.raises(ValueError, match="model.lang_len=77, model.lang_dim=512"):
         train_cli.load_language(str(tmp_path / "lang"), "minilm", tiny_demo_root, tasks, 512, 77)
+    # A cache with every text the run needs is used as it is, even one of another encoder (a PerAct2
+    # run needs no skill templates); it is never extended with this encoder's embeddings.
+    fake_dir = tmp_path / "fake"
+    texts = tuple(dict.fromkeys(wanted))
+    fake_cache(texts).save(language.cache_path(fake_dir, "minilm"))
+    used = train_cli.load_language(str(fake_dir), "minilm", tiny_demo_root, tasks, 384, 77)
+    assert used.encoder_id == "fake" and used.texts == texts
+    with pytest.raises(ValueError, match="encoder_id is 'fake'"):
+        train_cli.load_language(str(fake_dir), "minilm", tiny_demo_root, tasks, 384, 77,
+                                skill_texts=language.SKILL_TEXTS[:2])
 
 
 # ---------------------------------------------------------------------------------------------------
