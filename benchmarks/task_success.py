@@ -29,6 +29,7 @@ import envs
 from anybimanual_jax import evaluation
 from envs import demos
 from envs import rollout
+from experiments import generate_demos
 
 EXPERT, DISCRETIZED, NOOP, RANDOM = 0, 1, 2, 3
 POLICIES = ("expert", "discretized", "noop", "random")
@@ -36,17 +37,12 @@ EXPERT_BAR, RANDOM_BAR = 0.95, 0.05
 
 
 def parse_tasks(spec: str) -> list[str]:
-  if spec == "bimanual":
-    return list(envs.ALL_BIMANUAL_TASKS)
-  if spec == "unimanual":
-    return list(envs.ALL_UNIMANUAL_TASKS)
+  """`bimanual`, `unimanual`, `all` (both suites) or comma-separated names (generate_demos' parser)."""
+  if spec in ("bimanual", "unimanual"):
+    return generate_demos.parse_tasks("all", kind=spec)
   if spec == "all":
-    return list(envs.ALL_BIMANUAL_TASKS) + list(envs.ALL_UNIMANUAL_TASKS)
-  names = [n for n in spec.split(",") if n]
-  unknown = [n for n in names if n not in envs.REGISTRY]
-  if unknown:
-    raise ValueError(f"--tasks: unknown task(s) {unknown}; known: {sorted(envs.REGISTRY)}")
-  return names
+    return generate_demos.parse_tasks("all", "bimanual") + generate_demos.parse_tasks("all", "unimanual")
+  return generate_demos.parse_tasks(spec)
 
 
 def measure_task(task: str, seeds: int, batch_size: int) -> dict:
