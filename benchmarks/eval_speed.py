@@ -2,18 +2,20 @@
 
     python -m benchmarks.eval_speed --config experiments/configs/peract2.py:small [--tasks all]
         [--batch 50] [--image-size 128] [--max-steps 25] [--episodes 100] [--repeats 2]
+        [--compile-workers 1] [--json summary.json]
 
 For each task: the config's model with freshly initialised parameters (the speed does not depend on
 the weights) and random instruction embeddings drives `--batch` episodes through one jitted rollout
 (envs.rollout: render six cameras -> voxelise -> policy -> env.step, `--max-steps` keyframes; a
 `lax.scan` always runs the whole budget, so the time is that of full-length episodes). Reports the
-compile time (first call), the best of `--repeats` timed calls per batch, episodes/minute, and the
+compile time (`--compile-workers` tasks compiled at once), the best of `--repeats` timed calls per batch, episodes/minute, and the
 protocol time = sum over tasks of ceil(episodes / batch) batches (compiles excluded). Prints a
 Markdown table and one JSON line.
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import time
@@ -24,9 +26,11 @@ import numpy as np
 
 import envs
 from anybimanual_jax import evaluation
+from anybimanual_jax import fileio
 from anybimanual_jax.models import config as config_lib
 from anybimanual_jax.models import skill_manager
 from anybimanual_jax.training import train as train_lib
+from benchmarks import compile_pool
 from experiments import evaluate
 from experiments.configs import common
 
@@ -50,6 +54,8 @@ def main(argv=None) -> dict:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--max-steps", type=int, default=25)
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--compile-workers", type=int, default=1, help="tasks compiled at once (threads)")
+    p.add_argument("--json", default=None, help="also write the summary to this JSON file")
     args = p.parse_args(argv)
     config = common.load_config(args.config)
     tasks = evaluate.select_tasks(args.tasks, config)
@@ -59,18 +65,21 @@ def main(argv=None) -> dict:
     if texts:
         bank = skill_manager.random_skill_bank(jax.random.key(1), len(texts), m.lang_len, m.lang_dim)
     params = random_params(config, bank)
-    rows = []
-    for task in tasks:
+    seeds = jnp.asarray(evaluation.evaluation_seeds(args.batch), jnp.int32)
+
+    def compile_task(task):
         env = evaluate.make_env(task, config, (args.image_size, args.image_size), args.max_steps)
         nv = env.num_variations
         tokens = jax.random.normal(jax.random.key(2), (nv, m.lang_len, m.lang_dim))
         mask = jnp.ones((nv, m.lang_len), bool)
         policy = evaluate.model_policy(config, params, tokens, mask, env.acting_arm, bank)
-        run = evaluation.make_runner(env, policy)
-        seeds = jnp.asarray(evaluation.evaluation_seeds(args.batch), jnp.int32)
-        start = time.perf_counter()
-        jax.block_until_ready(run(seeds))
-        compile_s = time.perf_counter() - start
+        return evaluation.make_runner(env, policy).lower(seeds).compile()
+
+    compiled = compile_pool.build_all({t: functools.partial(compile_task, t) for t in tasks},
+                                      args.compile_workers)
+    rows = []
+    for task, (run, compile_s) in compiled.items():
+        jax.block_until_ready(run(seeds))  # untimed first call
         best = float("inf")
         for _ in range(args.repeats):
             start = time.perf_counter()
@@ -97,6 +106,8 @@ def main(argv=None) -> dict:
                "episodes": args.episodes, "tasks": rows, "protocol_s": total,
                "params": int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))}
     print(json.dumps(summary))
+    if args.json:
+        fileio.atomic_write_text(args.json, json.dumps(summary, indent=1))
     return summary
 
 

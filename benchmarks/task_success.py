@@ -1,7 +1,7 @@
 """The task suites' bars: scripted expert, no-op and random-keyframe success per task and variation.
 
     python -m benchmarks.task_success [--tasks bimanual|unimanual|all|name,name] [--seeds 32]
-                                      [--batch-size 64] [--json out.json]
+                                      [--batch-size 64] [--compile-workers 1] [--json out.json]
 
 For every task, one compiled rollout (render off, the task's own scene defaults) runs, for each
 variation, `--seeds` episodes of the expert, of the expert's keyframes through the policy's action
@@ -17,8 +17,8 @@ reported (benchmarks/RESULTS.md).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
-import os
 import time
 
 import jax
@@ -27,6 +27,8 @@ import numpy as np
 
 import envs
 from anybimanual_jax import evaluation
+from anybimanual_jax import fileio
+from benchmarks import compile_pool
 from envs import demos
 from envs import rollout
 from experiments import generate_demos
@@ -36,28 +38,25 @@ POLICIES = ("expert", "discretized", "noop", "random")
 EXPERT_BAR, RANDOM_BAR = 0.95, 0.05
 
 
-def parse_tasks(spec: str) -> list[str]:
-  """`bimanual`, `unimanual`, `all` (both suites) or comma-separated names (generate_demos' parser)."""
-  if spec in ("bimanual", "unimanual"):
-    return generate_demos.parse_tasks("all", kind=spec)
-  if spec == "all":
-    return generate_demos.parse_tasks("all", "bimanual") + generate_demos.parse_tasks("all", "unimanual")
-  return generate_demos.parse_tasks(spec)
-
-
-def measure_task(task: str, seeds: int, batch_size: int) -> dict:
-  """{policy: success rate per variation [V]} plus timings, over `seeds` seeds per variation."""
+def compile_task(task: str, batch_size: int):
+  """The task's env (render off) and one rollout of all four policies, compiled for `batch_size`."""
   env = envs.load(task, render=False)
   policy = rollout.switch_policy((rollout.expert_policy,
                                   evaluation.discretized_expert_policy(evaluation.VoxelSpec()),
                                   rollout.noop_policy, rollout.random_policy))
   run = jax.jit(lambda keys, variations, index: rollout.rollout(
       env, policy, keys, variations, policy_index=index)["success"])
+  index = jnp.zeros(batch_size, jnp.int32)
+  return env, run.lower(demos.episode_keys(list(range(batch_size))), index, index).compile()
+
+
+def measure_task(task: str, env, run, seeds: int, batch_size: int) -> dict:
+  """{policy: success rate per variation [V]} plus timings, over `seeds` seeds per variation, with
+  `run` compiled by `compile_task(task, batch_size)`."""
   # Every (policy, variation, seed) episode, in fixed-size batches (the last one padded).
   jobs = [(p, v, s) for p in range(len(POLICIES)) for v in range(env.num_variations) for s in range(seeds)]
-  batch_size = min(batch_size, len(jobs))
   success = np.zeros(len(jobs), bool)
-  t0, compile_s = time.perf_counter(), None
+  t0 = time.perf_counter()
   for start in range(0, len(jobs), batch_size):
     chunk = jobs[start:start + batch_size]
     padded = chunk + [chunk[-1]] * (batch_size - len(chunk))
@@ -66,12 +65,10 @@ def measure_task(task: str, seeds: int, batch_size: int) -> dict:
     keys = demos.episode_keys((v * 100_000 + s).tolist())
     out = np.asarray(run(keys, jnp.asarray(v), jnp.asarray(p)))
     success[start:start + len(chunk)] = out[:len(chunk)]
-    if compile_s is None:
-      compile_s = time.perf_counter() - t0
   seconds = time.perf_counter() - t0
   rates = success.reshape(len(POLICIES), env.num_variations, seeds).mean(axis=-1)
   result = {"task": task, "seeds_per_variation": seeds, "variations": env.num_variations,
-            "episodes": len(jobs), "seconds": seconds, "first_batch_s": compile_s}
+            "episodes": len(jobs), "seconds": seconds}
   for i, name in enumerate(POLICIES):
     result[name] = rates[i].tolist()
   result["meets_bars"] = bool((rates[EXPERT] >= EXPERT_BAR).all()
@@ -91,29 +88,29 @@ def main(argv=None) -> None:
   parser.add_argument("--tasks", default="all", help="bimanual, unimanual, all, or names (comma-separated)")
   parser.add_argument("--seeds", type=int, default=32, help="episodes per variation and policy")
   parser.add_argument("--batch-size", type=int, default=64)
+  parser.add_argument("--compile-workers", type=int, default=1, help="tasks compiled at once (threads)")
   parser.add_argument("--json", default=None, help="also write the numbers to this JSON file")
   args = parser.parse_args(argv)
   if args.seeds < 1 or args.batch_size < 1:
     parser.error("--seeds and --batch-size must be >= 1")
-  tasks = parse_tasks(args.tasks)
+  tasks = generate_demos.parse_suites(args.tasks)
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {dev.device_kind}; {args.seeds} seeds per variation and policy, "
         f"whole episode budget, batch {args.batch_size}\n")
   print("| task | variations | expert (per variation) | discretised expert | no-op | random | bars met | seconds |")
   print("|---|---:|---|---|---:|---:|:---:|---:|")
+  compiled = compile_pool.build_all(
+      {t: functools.partial(compile_task, t, args.batch_size) for t in tasks}, args.compile_workers)
   results = []
-  for task in tasks:
-    r = measure_task(task, args.seeds, args.batch_size)
+  for task, ((env, run), compile_s) in compiled.items():
+    r = {**measure_task(task, env, run, args.seeds, args.batch_size), "compile_s": compile_s}
     results.append(r)
     print(f"| {task} | {r['variations']} | {_fmt(r['expert'])} | {_fmt(r['discretized'])} | {np.mean(r['noop']):.0%} | "
           f"{np.mean(r['random']):.0%} | {'yes' if r['meets_bars'] else 'NO'} | {r['seconds']:.0f} |",
           flush=True)
-  if args.json:
-    tmp = args.json + ".tmp"
-    with open(tmp, "w") as f:
-      json.dump({"device": f"{dev.platform} {dev.device_kind}", "results": results}, f, indent=1)
-    os.replace(tmp, args.json)
-
+    if args.json:  # after every task: a run cut short keeps what it measured
+      fileio.atomic_write_text(args.json, json.dumps(
+          {"device": f"{dev.platform} {dev.device_kind}", "results": results}, indent=1))
 
 if __name__ == "__main__":
   main()

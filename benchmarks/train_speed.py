@@ -29,6 +29,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from anybimanual_jax import fileio
+
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments",
+                          "configs")
+
 
 def synthetic_datasets(num_samples: int, image: int, seed: int = 0) -> dict:
     """One task of `num_samples` one-keyframe episodes: cameras 2 m up looking down at the table."""
@@ -50,12 +55,14 @@ def synthetic_datasets(num_samples: int, image: int, seed: int = 0) -> dict:
     return {"benchmark": (episodes, manifest)}
 
 
-def _fake_cache(width: int, max_len: int):
+def _fake_cache(width: int, max_len: int, texts=("benchmark instruction",)):
+    """Random token embeddings (10 tokens each) for `texts`."""
     from anybimanual_jax import language
-    mask = np.arange(max_len)[None] < 10
-    tokens = np.random.default_rng(0).normal(size=(1, max_len, width)).astype(np.float32) * mask[..., None]
-    return language.EmbeddingCache("benchmark", width, max_len, ("benchmark instruction",), tokens,
-                                   mask, np.zeros((1, width), np.float32))
+    texts = tuple(texts)
+    mask = np.tile(np.arange(max_len)[None] < 10, (len(texts), 1))
+    tokens = np.random.default_rng(0).normal(size=(len(texts), max_len, width)).astype(np.float32)
+    return language.EmbeddingCache("benchmark", width, max_len, texts, tokens * mask[..., None], mask,
+                                   np.zeros((len(texts), width), np.float32))
 
 
 def _flops(compiled) -> float:
@@ -73,11 +80,13 @@ def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, war
     from anybimanual_jax.training import train as train_lib
     from experiments.configs import common
 
-    config = common.apply_overrides(common.base_config(kind, variant), [
+    config = common.apply_overrides(common.load_config(f"{CONFIG_DIR}/{kind}.py:{variant}"), [
         f"train.batch_size={batch}", f"model.dtype={precision}", "train.updates_per_call=1",
         f"train.num_steps={steps + warmup}", f"train.checkpoint_every={steps + warmup}"])
-    buffer = data_lib.build_buffer(synthetic_datasets(samples, image),
-                                   _fake_cache(config.model.lang_dim, config.model.lang_len))
+    skills = train_lib.skill_texts(config)
+    cache = _fake_cache(config.model.lang_dim, config.model.lang_len,
+                        ("benchmark instruction",) + tuple(skills or ()))
+    buffer = data_lib.build_buffer(synthetic_datasets(samples, image), cache, skill_texts=skills)
     mesh = train_lib.make_mesh(config.train.num_devices)
     train_lib.check_setup(config, buffer, mesh)
     buffer = jax.device_put(buffer, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
@@ -138,7 +147,7 @@ def _table(results, peak_tflops: float) -> str:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--kind", default="peract2", help="model kind (peract, peract2, peract_lf)")
+    parser.add_argument("--kind", default="peract2", help="model kind: a config file of experiments/configs (peract, peract2, peract_lf, anybimanual)")
     parser.add_argument("--variant", default=None,
                         help="config variant (default: paper on GPU, tiny elsewhere)")
     parser.add_argument("--batch", default="4,16", help="comma-separated global batch sizes")
@@ -183,10 +192,9 @@ def main(argv=None) -> None:
                 error=f"worker exited {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}")
             results.append(result)
             print(json.dumps(result), flush=True)
+            if args.out:  # after every configuration: a sweep cut short keeps what it measured
+                fileio.atomic_write_text(args.out, json.dumps(results, indent=1))
     print(_table(results, args.peak_tflops))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(results, f, indent=1)
 
 
 if __name__ == "__main__":

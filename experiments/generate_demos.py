@@ -34,6 +34,15 @@ def parse_tasks(spec: str, kind: str = "bimanual") -> list[str]:
   return tasks
 
 
+def parse_suites(spec: str) -> list[str]:
+  """`bimanual`, `unimanual`, `all` (both suites, bimanual first) or comma-separated task names."""
+  if spec in ("bimanual", "unimanual"):
+    return parse_tasks("all", kind=spec)
+  if spec == "all":
+    return parse_tasks("all", "bimanual") + parse_tasks("all", "unimanual")
+  return parse_tasks(spec)
+
+
 def generate_task(task: str, episodes: int, out: str, image_size: int, batch_size: int,
                   seed_offset: int = 0, max_attempts_factor: int = 3) -> dict:
   env = envs.load(task, camera={"height": image_size, "width": image_size})

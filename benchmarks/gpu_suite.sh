@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# The GPU benchmarks of benchmarks/RESULTS.md, in stages that each fit one 10-minute device call.
+#
+#   bash benchmarks/gpu_suite.sh OUT_DIR STAGE [SECONDS]
+#
+# STAGE train:   train_speed, PerAct2-paper and AnyBimanual-paper, batch 4 (bf16, fp32), then PerAct2
+#                batch 16 (issue 5 and 6 targets), most important first.
+#       sim:     demo_speed (100 demos of every task, 128 px) and eval_speed (small policy, all tasks,
+#                100 episodes x 25 keyframes; the paper policy on one task), tasks compiled 12
+#                at a time.
+#       success: task_success, every task, 32 seeds per variation and policy.
+# SECONDS bounds the whole stage (default 540): each benchmark gets what is left, and every benchmark
+# writes its JSON after each configuration or task, so a stage cut short keeps what it measured.
+# Logs and JSON files go to OUT_DIR.
+set -u
+out=${1:?OUT_DIR}; stage=${2:?STAGE}; budget=${3:-540}
+mkdir -p "$out"
+end=$((SECONDS + budget))
+left() { echo $((end - SECONDS > 1 ? end - SECONDS : 1)); }
+run() {  # run NAME ARGS...: python -m ARGS, bounded by the time left, output to OUT/NAME.log
+  local name=$1; shift
+  echo "== $name ($(left) s left): $*"
+  timeout "$(left)" python3 -m "$@" > "$out/$name.log" 2>&1
+  echo "== $name exit $?"; tail -n 25 "$out/$name.log"
+}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
+case $stage in
+  train)
+    for kind in peract2 anybimanual; do
+      run "train_${kind}_b4" benchmarks.train_speed --kind "$kind" --variant paper --batch 4 \
+        --precision bfloat16,float32 --out "$out/train_${kind}_b4.json"
+    done
+    run train_peract2_b16 benchmarks.train_speed --kind peract2 --variant paper --batch 16 \
+      --precision bfloat16,float32 --out "$out/train_peract2_b16.json" ;;
+  sim)
+    run demo_speed benchmarks.demo_speed --tasks all --episodes 100 --batch-size 100 --image-size 128 \
+      --compile-workers 12 --json "$out/demo_speed.json"
+    run eval_speed benchmarks.eval_speed --config experiments/configs/peract2.py:small --tasks all \
+      --batch 50 --episodes 100 --image-size 128 --max-steps 25 --compile-workers 12 \
+      --json "$out/eval_speed.json"
+    run eval_speed_paper benchmarks.eval_speed --config experiments/configs/peract2.py:paper \
+      --tasks lift_ball --batch 50 --episodes 100 --image-size 128 --max-steps 25 \
+      --json "$out/eval_speed_paper.json" ;;
+  success)
+    run task_success benchmarks.task_success --tasks all --seeds 32 --batch-size 256 \
+      --compile-workers 12 --json "$out/task_success.json" ;;
+  *) echo "unknown stage $stage (train, sim, success)"; exit 2 ;;
+esac
