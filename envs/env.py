@@ -10,6 +10,10 @@ something), segmentation [6,H,W] (geom id, -1 = none), camera_pos [6,3] and came
 frames in the world, MuJoCo convention: looking along -z); and proprio [2,4] per arm (right, left):
 [gripper_open, finger joint 1, finger joint 2 (0..0.04 m), t] with t = (1 - k/(L-1)) * 2 - 1 after k of
 the episode's L keyframes.
+
+`State.metrics`: success, the IK residuals ik_pos_err / ik_rot_err [2], and physics_diverged: a
+keyframe whose physics blew up (non-finite or absurd joint positions/speeds, `physics_sound`) is undone
+and ends the episode as a failure, so no NaN reaches observations, policies or losses.
 """
 from __future__ import annotations
 
@@ -146,8 +150,10 @@ class Env:
         "held": -jnp.ones(2, jnp.int32),
         "gripper_open": jnp.ones(2, jnp.float32),
         "task": task_state,
+        "diverged": jnp.zeros((), bool),
     }
-    metrics = {"success": jnp.zeros((), bool), "ik_pos_err": jnp.zeros(2), "ik_rot_err": jnp.zeros(2)}
+    metrics = {"success": jnp.zeros((), bool), "ik_pos_err": jnp.zeros(2), "ik_rot_err": jnp.zeros(2),
+               "physics_diverged": jnp.zeros((), bool)}
     return State(data=d, obs=self._observe(d, info), reward=jnp.zeros(()), done=jnp.zeros((), bool),
                  metrics=metrics, info=info)
 
@@ -163,12 +169,20 @@ class Env:
       action = action.at[self.parked].set(self._park_action)
     d, eq_data, held, pos_err, rot_err, trace = self.controller.execute(
         self.mjx_model, state.data, state.info["eq_data"], state.info["held"], action)
+    # A keyframe whose physics diverged is undone: the episode keeps its last sound state and ends
+    # as a failure (metrics["physics_diverged"]); nothing non-finite reaches observations or policies.
+    diverged = ~physics_sound(d)
+    keep_old = lambda new, old: jnp.where(diverged, old, new)
+    d = jax.tree.map(keep_old, d, state.data)
+    eq_data, held = keep_old(eq_data, state.info["eq_data"]), keep_old(held, state.info["held"])
     info = {**state.info, "step": state.info["step"] + 1, "eq_data": eq_data, "held": held,
-            "gripper_open": (action[:, 7] > 0.5).astype(jnp.float32)}
+            "gripper_open": (action[:, 7] > 0.5).astype(jnp.float32),
+            "diverged": state.info["diverged"] | diverged}
     info["task"] = self.task.update(d, info)
-    success = self.task.success(d, info)
-    done = success | (info["step"] >= self.episode_length)
-    metrics = {"success": success, "ik_pos_err": pos_err, "ik_rot_err": rot_err}
+    success = self.task.success(d, info) & ~info["diverged"]
+    done = success | info["diverged"] | (info["step"] >= self.episode_length)
+    metrics = {"success": success, "ik_pos_err": pos_err, "ik_rot_err": rot_err,
+               "physics_diverged": info["diverged"]}
     state = State(data=d, obs=self._observe(d, info), reward=success.astype(jnp.float32), done=done,
                   metrics=metrics, info=info)
     return state, trace
@@ -193,6 +207,17 @@ class Env:
                  segmentation=img["geom_id"], camera_pos=d.cam_xpos[cam],
                  camera_mat=d.cam_xmat[cam].reshape(-1, 3, 3))
     return obs
+
+
+# Joint speeds (m/s or rad/s) and positions (m or rad) beyond these mean the simulation is blowing up:
+# the scene is 2 m across, the arms move at most ~10 rad/s and a thrown object at most ~50 m/s.
+DIVERGED_SPEED = 100.0
+DIVERGED_POSITION = 100.0
+
+
+def physics_sound(d: mjx.Data) -> jax.Array:
+  """True unless the physics state is non-finite or absurd (see DIVERGED_SPEED/POSITION)."""
+  return (jnp.all(jnp.abs(d.qpos) < DIVERGED_POSITION) & jnp.all(jnp.abs(d.qvel) < DIVERGED_SPEED))
 
 
 def make_config(**overrides: Any) -> EnvConfig:

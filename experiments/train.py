@@ -132,7 +132,8 @@ def load_language(lang_dir: str, encoder: str, data_dir: str, tasks, width: int,
         texts = list(dict.fromkeys(wanted + list(language.SKILL_TEXTS)))
         print(f"building the language cache {path} ({len(texts)} texts, {encoder} on CPU)")
         with jax.default_device(jax.devices("cpu")[0]):
-            language.EmbeddingCache.build(language.load_encoder(encoder), texts).save(path)
+            cache = language.EmbeddingCache.build(language.load_encoder(encoder), texts)
+        cache = dataclasses.replace(cache, path=cache.save(path))
     else:
         cache = language.EmbeddingCache.load(path)
         missing = [t for t in dict.fromkeys(wanted) if t not in set(cache.texts)]
@@ -140,8 +141,8 @@ def load_language(lang_dir: str, encoder: str, data_dir: str, tasks, width: int,
             print(f"extending the language cache {path} ({len(missing)} new texts, "
                   f"{len(cache.texts) + len(missing)} in all, {encoder} on CPU)")
             with jax.default_device(jax.devices("cpu")[0]):
-                cache.extended(language.load_encoder(encoder), missing).save(path)
-    cache = language.EmbeddingCache.load(path)
+                cache = cache.extended(language.load_encoder(encoder), missing)
+            cache = dataclasses.replace(cache, path=cache.save(path))
     if (cache.width, cache.max_len) != (width, max_len):
         raise ValueError(f"language cache {path} has tokens {cache.max_len} x {cache.width} but the "
                          f"config has model.lang_len={max_len}, model.lang_dim={width}")

@@ -101,6 +101,30 @@ def test_controller_reaches_random_targets_without_nan(empty_fns, empty_env):
   assert rot_err.max() < 5.0
 
 
+def test_diverged_physics_is_undone_and_ends_the_episode(empty_fns, empty_env):
+  """A keyframe that blows the physics up (here: a cube launched at 100 km/s in env 0) is undone:
+  env 0 keeps its state, is done and failed, and reports physics_diverged; env 1 steps normally."""
+  _, step = empty_fns
+  state = _reset(empty_fns)
+  m = empty_env.mj_model
+  cube_dof = int(m.jnt_dofadr[np.nonzero(m.jnt_type == 0)[0][0]])   # the first free joint
+  qvel = state.data.qvel.at[0, cube_dof].set(1e5)
+  state = state.replace(data=state.data.replace(qvel=qvel))
+  assert not bool(state.metrics["physics_diverged"].any())
+  action = jnp.broadcast_to(_topdown_action([0.2, -0.15, 0.95], [0.2, 0.15, 0.95]), (B, 2, 9))
+  out = step(state, action)
+  np.testing.assert_array_equal(out.metrics["physics_diverged"], [True, False])
+  np.testing.assert_array_equal(out.done, [True, False])
+  assert not bool(out.metrics["success"][0])
+  np.testing.assert_array_equal(out.data.qpos[0], state.data.qpos[0])
+  assert not np.allclose(out.data.qpos[1], state.data.qpos[1])
+  for name, x in out.obs.items():
+    assert np.isfinite(np.asarray(x, np.float32)).all(), name
+  # It stays failed: the next keyframe (sound or not) cannot make the episode succeed.
+  again = step(out, action)
+  assert bool(again.metrics["physics_diverged"][0]) and bool(again.done[0])
+
+
 def test_unreachable_target_reports_residual_not_nan(empty_fns):
   _, step = empty_fns
   state = _reset(empty_fns)

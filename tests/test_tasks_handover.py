@@ -413,11 +413,12 @@ def _random_episodes(runner, num_steps, seed):
 
 
 def _random(runner, num_steps, seed=3):
-  """Random keyframes: success < 5%; the episodes that stayed finite are physically plausible (NaN is
-  tested separately, below)."""
+  """Random keyframes: success < 5%; the episodes whose physics never diverged are physically
+  plausible (divergence is tested separately, below)."""
   env = runner.env
   state, trace, success = _random_episodes(runner, num_steps, seed)
-  finite = np.isfinite(trace).all(axis=(0, 2)) & np.isfinite(np.asarray(state.data.qvel)).all(-1)
+  # Episodes whose physics diverged (undone by env.step) are tested separately, below.
+  finite = ~np.asarray(state.metrics["physics_diverged"])
   print(f"\n{env.name}: random {success.mean():.0%} of {success.size} in {num_steps} keyframes "
         f"({(~finite).sum()} episodes blew up)")
   assert success.mean() < 0.05
@@ -428,21 +429,19 @@ def _random(runner, num_steps, seed=3):
   return state
 
 
-_BLOW_UP = pytest.mark.xfail(
-    reason="random keyframes swing the arms at up to ~10 rad/s (the controller has no joint speed "
-           "limit), fingers sink ~1 cm into a free object within one 5 ms step, and with 3 solver "
-           "iterations MJX then diverges in some episodes (shared controller/scene settings)",
-    strict=False)
-
-
-@pytest.mark.parametrize("fixture", ["buttons", pytest.param("handover", marks=_BLOW_UP),
-                                     pytest.param("handover_easy", marks=_BLOW_UP)])
+@pytest.mark.parametrize("fixture", ["buttons", "handover", "handover_easy"])
 def test_random_keyframes_never_blow_up(fixture, request):
+  """Random keyframes swing the arms at up to ~10 rad/s (the controller has no joint speed limit) and
+  can make MJX diverge in handover episodes; env.step undoes such a keyframe and fails the episode
+  (metrics["physics_diverged"]), so no state is ever non-finite."""
   runner = request.getfixturevalue(fixture)
-  state, trace, _ = _random_episodes(runner, 10, 3)
+  state, trace, success = _random_episodes(runner, 10, 3)
   bad = ~np.isfinite(trace).all(axis=(0, 2))
   assert not bad.any(), f"{bad.sum()} of {bad.size} random episodes reached NaN"
   assert np.isfinite(np.asarray(state.data.qvel)).all()
+  diverged = np.asarray(state.metrics["physics_diverged"])
+  print(f"\n{runner.env.name}: physics diverged in {diverged.sum()} of {diverged.size} episodes")
+  assert not (diverged & success).any()
 
 
 @pytest.mark.parametrize("fixture", ["buttons", "handover", "handover_easy"])

@@ -398,11 +398,7 @@ def _other_variation_done(env, state, other):
   return np.asarray(jax.vmap(task.success)(d, info))
 
 
-# Known shortfalls (2026-12-13, CPU; see the issue notes and benchmarks/task_success.py):
-# random keyframes drive MJX to NaN in some episodes of these tasks (no joint speed limit in the
-# controller: the arms swing at up to ~10 rad/s into free objects),
-BLOW_UP = {name: "random keyframes reach NaN in MJX (no joint speed limit in the controller)"
-           for name in ("sweep_to_dustpan", "meat_off_grill")}
+# Known shortfall (2026-12-13, CPU; see the issue notes and benchmarks/task_success.py):
 # and this expert is below the 95% bar (the other pan's expert swept all dirt in 3 of 4 episodes).
 WEAK_EXPERT = {"sweep_to_dustpan": "the sweep expert is below the 95% bar"}
 
@@ -440,8 +436,11 @@ def _noop(runner, num_steps, seed=2):
 
 def _random(runner, num_steps, seed=3):
   state, trace, success = runner(RANDOM, seed=seed, num_steps=num_steps)
-  print(f"\n{runner.env.name}: random {success.mean():.0%} of {success.size} in {num_steps} keyframes")
+  diverged = np.asarray(state.metrics["physics_diverged"])
+  print(f"\n{runner.env.name}: random {success.mean():.0%} of {success.size} in {num_steps} keyframes, "
+        f"physics diverged in {diverged.mean():.0%}")
   assert success.mean() < 0.05
+  assert not (success & diverged).any()
   assert np.isfinite(trace).all()
   return success
 
@@ -450,9 +449,10 @@ def test_noop_never_succeeds(runner):
   _noop(runner, num_steps=3)
 
 
-def test_random_keyframes_fail(runner, request):
-  if runner.env.name in BLOW_UP:
-    request.applymarker(pytest.mark.xfail(reason=BLOW_UP[runner.env.name], strict=False))
+def test_random_keyframes_fail(runner):
+  # Random keyframes can blow the physics up (no joint speed limit in the controller: the arms swing
+  # at up to ~10 rad/s into free objects); env.step undoes such keyframes and fails the episode, so
+  # the states stay finite (checked in _random).
   _random(runner, num_steps=10)
 
 
