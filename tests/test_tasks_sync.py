@@ -418,11 +418,6 @@ def test_initial_states_never_succeed_and_are_random(runner):
 # -------------------------------------------------------------------------------------------------
 # Episodes.
 
-# Experts whose planned joint paths are known to bring the arms into contact (measured 2026-12-13, CPU:
-# lift_tray's hands overlap by 2.5 cm on the way over the tray; the welds still lift it in 8/8).
-PATHS_TOUCH = {"lift_tray": "the hands' planned paths over the tray overlap (known, see the issue notes)"}
-
-
 def test_expert(runner):
   env = runner.env
   state, trace, success = runner(EXPERT, seed=0, num_steps=env.task.num_expert_steps)
@@ -430,12 +425,7 @@ def test_expert(runner):
         f"keyframes")
   assert success.mean() >= 0.95, f"expert succeeded on {success.mean():.0%}: {success}"
   check_states(env, _all_states(trace), state, on_table=True)
-  try:
-    closest = check_expert_paths(env, trace)
-  except AssertionError as err:
-    if env.name in PATHS_TOUCH:
-      pytest.xfail(f"{PATHS_TOUCH[env.name]}: {err}")
-    raise
+  closest = check_expert_paths(env, trace)
   print(f"closest approach of the arms along the expert's paths: {closest:.4f} m")
   held = np.asarray(state.info["held"])
   if env.name == "push_box":

@@ -9,7 +9,8 @@ Success: the tray and the cube are at least `lift_height` above their resting he
 still on the tray (over its base, in the tray's frame), and both grippers hold the tray.
 
 Expert keyframes:
-  0. both arms, over lifted paths, 10 cm above their handles, open, fingers across the handle;
+  0. both arms, straight from home (a joint-space path, clear of the tray: the lifted path would
+     swing the hands into each other), 10 cm above their handles, open, fingers across the handle;
   1. straight down: TCP at the middle of the handle's grip height;
   2. close both grippers (the welds attach);
   3. lift both by half the lift distance, straight up;
@@ -137,5 +138,7 @@ class LiftTray(base.Task):
     lifted = tcp.at[:, 2].set(rest_z + jnp.where(k == 3, 0.5, 1.0) * c["lift"])
     target = jnp.select([k == 0, k <= 2], [grasp.at[:, 2].add(c["pregrasp_height"]), grasp], lifted)
     grip = jnp.full(2, jnp.where(k <= 1, 1.0, 0.0))
-    ignore = jnp.full(2, jnp.where(k == 0, 0.0, 1.0))
+    # Every move is a straight joint path (ignore_collisions = 1), the first one too: the lifted path
+    # (up, over, down) turns the wrists above the tray and swings the two hands into each other.
+    ignore = jnp.ones(2)
     return controller_lib.make_action(target, quat, grip, ignore)
