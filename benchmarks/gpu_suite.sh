@@ -3,8 +3,10 @@
 #
 #   bash benchmarks/gpu_suite.sh OUT_DIR STAGE [SECONDS]
 #
-# STAGE train:   train_speed, PerAct2-paper and AnyBimanual-paper, batch 4 (bf16, fp32), then PerAct2
-#                batch 16 (issue 5 and 6 targets), most important first.
+# STAGE train:   train_speed at batch 4 in bf16, AnyBimanual-paper then its PerAct2-paper baseline
+#                (issue 6's overhead; AnyBimanual's paper compile alone takes > 3 minutes on an H100);
+#       train_fp32: the same in fp32;
+#       train_b16: PerAct2-paper at batch 16, bf16 and fp32 (issue 5).
 #       sim:     demo_speed (100 demos of every task, 128 px) and eval_speed (small policy, all tasks,
 #                100 episodes x 25 keyframes; the paper policy on one task), tasks compiled 12
 #                at a time.
@@ -25,11 +27,17 @@ run() {  # run NAME ARGS...: python -m ARGS, bounded by the time left, output to
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 case $stage in
-  train)
-    for kind in peract2 anybimanual; do
-      run "train_${kind}_b4" benchmarks.train_speed --kind "$kind" --variant paper --batch 4 \
-        --precision bfloat16,float32 --out "$out/train_${kind}_b4.json"
-    done
+  train)  # AnyBimanual against its PerAct2 baseline, measured in the same call
+    for kind in anybimanual peract2; do
+      run "train_${kind}_b4_bf16" benchmarks.train_speed --kind "$kind" --variant paper --batch 4 \
+        --precision bfloat16 --out "$out/train_${kind}_b4_bf16.json"
+    done ;;
+  train_fp32)
+    for kind in anybimanual peract2; do
+      run "train_${kind}_b4_fp32" benchmarks.train_speed --kind "$kind" --variant paper --batch 4 \
+        --precision float32 --out "$out/train_${kind}_b4_fp32.json"
+    done ;;
+  train_b16)
     run train_peract2_b16 benchmarks.train_speed --kind peract2 --variant paper --batch 16 \
       --precision bfloat16,float32 --out "$out/train_peract2_b16.json" ;;
   sim)
@@ -44,5 +52,5 @@ case $stage in
   success)
     run task_success benchmarks.task_success --tasks all --seeds 32 --batch-size 256 \
       --compile-workers 12 --json "$out/task_success.json" ;;
-  *) echo "unknown stage $stage (train, sim, success)"; exit 2 ;;
+  *) echo "unknown stage $stage (train, train_fp32, train_b16, sim, success)"; exit 2 ;;
 esac
