@@ -38,21 +38,23 @@ POLICIES = ("expert", "discretized", "noop", "random")
 EXPERT_BAR, RANDOM_BAR = 0.95, 0.05
 
 
-def compile_task(task: str, batch_size: int):
-  """The task's env (render off) and one rollout of all four policies, compiled for `batch_size`."""
+def compile_task(task: str, batch_size: int, seeds: int):
+  """The task's env (render off), one rollout of all four policies compiled for the batch size, and
+  that size: `batch_size`, or fewer when the task has fewer (policy, variation, seed) episodes."""
   env = envs.load(task, render=False)
+  batch_size = min(batch_size, len(POLICIES) * env.num_variations * seeds)
   policy = rollout.switch_policy((rollout.expert_policy,
                                   evaluation.discretized_expert_policy(evaluation.VoxelSpec()),
                                   rollout.noop_policy, rollout.random_policy))
   run = jax.jit(lambda keys, variations, index: rollout.rollout(
       env, policy, keys, variations, policy_index=index)["success"])
   index = jnp.zeros(batch_size, jnp.int32)
-  return env, run.lower(demos.episode_keys(list(range(batch_size))), index, index).compile()
+  return env, run.lower(demos.episode_keys(list(range(batch_size))), index, index).compile(), batch_size
 
 
 def measure_task(task: str, env, run, seeds: int, batch_size: int) -> dict:
   """{policy: success rate per variation [V]} plus timings, over `seeds` seeds per variation, with
-  `run` compiled by `compile_task(task, batch_size)`."""
+  `run` and `batch_size` from `compile_task`."""
   # Every (policy, variation, seed) episode, in fixed-size batches (the last one padded).
   jobs = [(p, v, s) for p in range(len(POLICIES)) for v in range(env.num_variations) for s in range(seeds)]
   success = np.zeros(len(jobs), bool)
@@ -100,10 +102,11 @@ def main(argv=None) -> None:
   print("| task | variations | expert (per variation) | discretised expert | no-op | random | bars met | seconds |")
   print("|---|---:|---|---|---:|---:|:---:|---:|")
   compiled = compile_pool.build_all(
-      {t: functools.partial(compile_task, t, args.batch_size) for t in tasks}, args.compile_workers)
+      {t: functools.partial(compile_task, t, args.batch_size, args.seeds) for t in tasks},
+      args.compile_workers)
   results = []
-  for task, ((env, run), compile_s) in compiled.items():
-    r = {**measure_task(task, env, run, args.seeds, args.batch_size), "compile_s": compile_s}
+  for task, ((env, run, batch_size), compile_s) in compiled.items():
+    r = {**measure_task(task, env, run, args.seeds, batch_size), "compile_s": compile_s}
     results.append(r)
     print(f"| {task} | {r['variations']} | {_fmt(r['expert'])} | {_fmt(r['discretized'])} | {np.mean(r['noop']):.0%} | "
           f"{np.mean(r['random']):.0%} | {'yes' if r['meets_bars'] else 'NO'} | {r['seconds']:.0f} |",
