@@ -28,10 +28,10 @@ PANDA_JOINT_SPEED = np.array([2.175] * 4 + [2.61] * 3)   # rad/s, Franka Panda d
 
 def commanded_peak_speeds(env, waypoints: jax.Array) -> jax.Array:
   """Peak |dq/dt| [arms, 7] of the set-points along planned paths `waypoints` [arms, K, 7]."""
-  cfg = env.config.controller
-  s = controller_lib._min_jerk(jnp.arange(cfg.move_substeps + 1, dtype=jnp.float32) / cfg.move_substeps)
-  q = jax.vmap(lambda w: jax.vmap(lambda si: controller_lib._path_point(w, si))(s))(waypoints)
-  return jnp.abs(jnp.diff(q, axis=1)).max(axis=1) / float(env.mj_model.opt.timestep)
+  n = env.config.controller.move_substeps
+  t = jnp.arange(n + 1, dtype=jnp.float32)
+  q = jax.vmap(lambda ti: controller_lib.setpoint(waypoints, ti, n))(t)         # [n+1, arms, 7]
+  return jnp.abs(jnp.diff(q, axis=0)).max(axis=0) / float(env.mj_model.opt.timestep)
 
 
 def measure_task(task: str, seeds: int) -> dict:

@@ -88,6 +88,13 @@ def _path_point(waypoints: jax.Array, s: jax.Array) -> jax.Array:
   return waypoints[k] + jnp.clip(frac, 0.0, 1.0) * (waypoints[k + 1] - waypoints[k])
 
 
+def setpoint(waypoints: jax.Array, t: jax.Array, move_substeps: int) -> jax.Array:
+  """The arms' joint set-points [A, 7] at physics substep t of a keyframe: along the planned paths
+  `waypoints` [A, K, 7] with min-jerk timing over `move_substeps`, held at the end after that."""
+  s = _min_jerk(jnp.minimum(t / move_substeps, 1.0))
+  return jax.vmap(_path_point, in_axes=(0, None))(waypoints, s)
+
+
 def plan_arm(q0, target_pos, target_quat, ignore_collisions, base_pos, base_rot,
              config: ControllerConfig):
   """Joint waypoints [4, 7] for one arm and the IK residual (position m, rotation rad)."""
@@ -221,8 +228,7 @@ class Controller:
 
     def substep(d, t):
       # One scan (one traced mjx.step) for the whole keyframe: arm phase, then gripper phase.
-      s = _min_jerk(jnp.minimum(t / n_move, 1.0))
-      q = jax.vmap(_path_point, in_axes=(0, None))(waypoints, s)
+      q = setpoint(waypoints, t, n_move)
       gripper_phase = t > n_arm
       ctrl = d.ctrl.at[idx.arm_ctrl].set(q)
       ctrl = ctrl.at[idx.finger_ctrl].set(jnp.where(gripper_phase, finger_after, finger_before))

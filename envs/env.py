@@ -11,7 +11,7 @@ frames in the world, MuJoCo convention: looking along -z); and proprio [2,4] per
 [gripper_open, finger joint 1, finger joint 2 (0..0.04 m), t] with t = (1 - k/(L-1)) * 2 - 1 after k of
 the episode's L keyframes.
 
-`State.metrics`: success, the IK residuals ik_pos_err / ik_rot_err [2], and physics_diverged: a
+`State.metrics`: success, the IK residuals ik_pos_err / ik_rot_err [2], and physics_diverged (sticky): a
 keyframe whose physics blew up (non-finite or absurd joint positions/speeds, `physics_sound`) is undone
 and ends the episode as a failure, so no NaN reaches observations, policies or losses.
 """
@@ -150,7 +150,6 @@ class Env:
         "held": -jnp.ones(2, jnp.int32),
         "gripper_open": jnp.ones(2, jnp.float32),
         "task": task_state,
-        "diverged": jnp.zeros((), bool),
     }
     metrics = {"success": jnp.zeros((), bool), "ik_pos_err": jnp.zeros(2), "ik_rot_err": jnp.zeros(2),
                "physics_diverged": jnp.zeros((), bool)}
@@ -172,17 +171,17 @@ class Env:
     # A keyframe whose physics diverged is undone: the episode keeps its last sound state and ends
     # as a failure (metrics["physics_diverged"]); nothing non-finite reaches observations or policies.
     diverged = ~physics_sound(d)
+    ever_diverged = state.metrics["physics_diverged"] | diverged
     keep_old = lambda new, old: jnp.where(diverged, old, new)
     d = jax.tree.map(keep_old, d, state.data)
     eq_data, held = keep_old(eq_data, state.info["eq_data"]), keep_old(held, state.info["held"])
     info = {**state.info, "step": state.info["step"] + 1, "eq_data": eq_data, "held": held,
-            "gripper_open": (action[:, 7] > 0.5).astype(jnp.float32),
-            "diverged": state.info["diverged"] | diverged}
+            "gripper_open": (action[:, 7] > 0.5).astype(jnp.float32)}
     info["task"] = self.task.update(d, info)
-    success = self.task.success(d, info) & ~info["diverged"]
-    done = success | info["diverged"] | (info["step"] >= self.episode_length)
+    success = self.task.success(d, info) & ~ever_diverged
+    done = success | ever_diverged | (info["step"] >= self.episode_length)
     metrics = {"success": success, "ik_pos_err": pos_err, "ik_rot_err": rot_err,
-               "physics_diverged": info["diverged"]}
+               "physics_diverged": ever_diverged}
     state = State(data=d, obs=self._observe(d, info), reward=success.astype(jnp.float32), done=done,
                   metrics=metrics, info=info)
     return state, trace

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs import cameras, robot
+from envs import cameras, controller, robot
 from envs.tasks import base as task_base
 
 B = 2
@@ -187,6 +187,25 @@ def test_non_unit_quaternion_is_normalised(empty_fns):
   zero = a.at[:, 3:7].set(0.0)   # a zero quaternion means the identity, not NaN
   out_z = step(state, jnp.broadcast_to(zero, (B, 2, 9)))
   assert np.isfinite(np.asarray(out_z.data.qpos)).all()
+
+
+def test_setpoints_follow_the_planned_path_with_min_jerk_timing():
+  """Set-points start at the first waypoint, reach the last after `move_substeps` and stay there,
+  pass the path's middle halfway (min-jerk is symmetric) and never leave the path's segments."""
+  waypoints = jnp.asarray([[[0.0] * 7, [0.0] * 6 + [1.0], [0.0] * 6 + [1.0], [1.0] + [0.0] * 5 + [1.0]],
+                           [[0.5] * 7] * 4])                                     # [2 arms, 4, 7]
+  n = 10
+  at = lambda t: np.asarray(controller.setpoint(waypoints, jnp.float32(t), n))
+  np.testing.assert_allclose(at(0), waypoints[:, 0], atol=1e-6)
+  np.testing.assert_allclose(at(n), waypoints[:, -1], atol=1e-6)
+  np.testing.assert_allclose(at(n + 5), waypoints[:, -1], atol=1e-6)
+  np.testing.assert_allclose(at(n / 2)[0], [0.0] * 6 + [1.0], atol=1e-6)     # arc length 1 of 2
+  np.testing.assert_allclose(at(3)[1], [0.5] * 7, atol=1e-6)                  # a path of one point
+  q = np.stack([at(t)[0] for t in range(n + 1)])
+  on_first = (q[:, 0] == 0) & np.all(q[:, 1:6] == 0)
+  on_second = np.isclose(q[:, 6], 1.0) & np.all(q[:, 1:6] == 0)
+  assert np.all(on_first | on_second)
+  assert np.all(np.diff(q[:, 6]) >= 0) and np.all(np.diff(q[:, 0]) >= 0)
 
 
 def test_wrong_action_shape_is_rejected(empty_env):

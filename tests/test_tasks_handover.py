@@ -418,13 +418,13 @@ def _random(runner, num_steps, seed=3):
   env = runner.env
   state, trace, success = _random_episodes(runner, num_steps, seed)
   # Episodes whose physics diverged (undone by env.step) are tested separately, below.
-  finite = ~np.asarray(state.metrics["physics_diverged"])
+  sound = ~np.asarray(state.metrics["physics_diverged"])
   print(f"\n{env.name}: random {success.mean():.0%} of {success.size} in {num_steps} keyframes "
-        f"({(~finite).sum()} episodes blew up)")
+        f"({(~sound).sum()} episodes blew up)")
   assert success.mean() < 0.05
-  assert finite.any()
-  check_plausible(env, trace[:, finite], np.asarray(state.data.qvel)[finite], RANDOM_PENETRATION_TOL)
-  closest = check_arms_apart(env, trace[:, finite], RANDOM_PENETRATION_TOL)
+  assert sound.any()
+  check_plausible(env, trace[:, sound], np.asarray(state.data.qvel)[sound], RANDOM_PENETRATION_TOL)
+  closest = check_arms_apart(env, trace[:, sound], RANDOM_PENETRATION_TOL)
   print(f"closest approach of the arms {closest:.4f} m")
   return state
 

@@ -203,11 +203,10 @@ def planned_path_states(env, trace, samples=16):
   action = trace["action"].reshape(-1, 2, 9)[run]
   adr = env.index.arm_qpos_adr
   waypoints = _planner(env)(jnp.asarray(before[:, adr]), jnp.asarray(action))        # [N, 2, 4, 7]
-  s = np.linspace(0.0, 1.0, samples)
-  s = s ** 3 * (10 - 15 * s + 6 * s * s)
-  path = jax.vmap(jax.vmap(jax.vmap(controller_lib._path_point, in_axes=(None, 0)), in_axes=(0, None)),
-                  in_axes=(0, None))(waypoints, jnp.asarray(s, jnp.float32))         # [N, 2, S, 7]
-  path = np.asarray(path).transpose(0, 2, 1, 3)                                       # [N, S, 2, 7]
+  n = env.config.controller.move_substeps
+  t = jnp.linspace(0.0, n, samples, dtype=jnp.float32)
+  path = jax.vmap(lambda w: jax.vmap(lambda ti: controller_lib.setpoint(w, ti, n))(t))(waypoints)
+  path = np.asarray(path)                                                             # [N, S, 2, 7]
   states = np.repeat(before[:, None], samples, axis=1)
   states[:, :, adr] = path
   return states.reshape(-1, env.mj_model.nq)
