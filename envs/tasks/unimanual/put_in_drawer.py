@@ -11,8 +11,9 @@ deep: once the drawer is out by more than that, the tray is clear of the carcass
 All drawers start CLOSED: the expert opens the named one first (as in RLBench), so the instruction,
 not the scene, says which drawer to use. The chest faces the acting arm diagonally (its outward normal
 `facing` in the layout frame points back towards the arm and to the arm's left) so that the hand reaches
-the handles with a horizontal approach; the item stands to the chest's right (seen from the arm),
-clear of the drawers' travel.
+the handles with a horizontal approach; the item stands to the chest's right (seen from the arm), far
+enough (`item_across`) that the hand, going down to it and coming back up, clears both the carcass and
+the open drawer beside it.
 
 Placement: the chest's front centre jitters in x, y and its yaw by +- `yaw_jitter`; the item jitters
 in the chest's frame (`item_across`, `item_out`) and in yaw.
@@ -23,7 +24,7 @@ Success: the item's centre lies inside the named drawer's tray (between its wall
 below the walls' top, in the drawer's frame) and no gripper holds it. The item in another drawer, on
 the table, or still held over the tray fails.
 
-Expert (8 keyframes, from the current poses like RLBench's waypoints):
+Expert (11 keyframes, from the current poses like RLBench's waypoints):
   0. pre-grasp `approach` in front of the named drawer's handle, gripper open, horizontal approach,
      fingers across the bar (straight joint path);
   1. straight to the bar (fingertips `grasp_depth` beyond its axis) and close: weld;
@@ -31,12 +32,19 @@ Expert (8 keyframes, from the current poses like RLBench's waypoints):
   3. open the gripper where it is (releases the handle);
   4. back off straight out along the drawer's axis by `approach` (leaving the handle on a joint-space
      path shoved the drawer back in by ~8 cm in some episodes, the tray then no longer clear);
-  5. above the item (`item_approach`), top-down, wrist yaw = the item's yaw (mod 90 deg) closest to the
-     arm's natural one (lifted joint path);
-  6. straight down (TCP at the item's centre) and close: weld;
-  7. carry it (lifted path) over the middle of the tray, `drop` above the floor, the fingers turned
-     parallel to the drawer's front (so the hand stays clear of the drawer above), and open: the item
-     drops in.
+  5. straight up to `safe_height` above the table, in front of the drawers (the lifted path from the
+     handle's height straight to the item swept the hand through the drawers' fronts);
+  6. above the item (`item_approach`), top-down, the finger axis (the hand's long side) along the
+     drawers' axis, wrist yaw = the item's yaw (mod 90 deg) closest to that (lifted joint path): the
+     hand keeps its narrow side towards the chest and the open drawer while it goes down;
+  7. straight down (TCP at the item's centre) and close: weld;
+  8. straight up to `safe_height` with the item, the hand turning to the carrying yaw (the fingers
+     parallel to the drawer's front, so the hand stays clear of the drawer above in the tray; near
+     the arm's natural yaw, which the IK reaches up there where the grasp yaw failed in some episodes);
+  9. carry it (lifted path) to `drop_approach` above the release pose;
+  10. straight down to the release pose, `drop_depth` behind the front plate and `drop` above the
+     floor, and open: the item drops in. (Going down in one lifted-path keyframe, the joint-space
+     path near the arm's base swung the hand ~10 cm in towards the chest, into the handles above.)
 After that (never reached: the episode has succeeded) the hand lifts straight up.
 """
 from __future__ import annotations
@@ -79,7 +87,7 @@ def _slot_centre_z(level: int) -> float:
 class PutInDrawer(base.Task):
   name = "put_in_drawer"
   kind = "unimanual"
-  num_expert_steps = 8
+  num_expert_steps = 11
 
   @classmethod
   def default_config(cls):
@@ -93,15 +101,18 @@ class PutInDrawer(base.Task):
         "tray_length": 0.14,
         "drawer_damping": 5.0,
         "item_half": 0.02,
-        "item_across": (0.21, 0.25),   # item centre in the chest frame: along the front (+: the
-        "item_out": (0.04, 0.11),      # arm's right) and out of it
+        "item_across": (0.27, 0.31),   # item centre in the chest frame: along the front (+: the
+        "item_out": (0.06, 0.12),      # arm's right) and out of it
         "item_yaw": (-0.6, 0.6),
         # expert
         "approach": 0.1,
         "grasp_depth": 0.015,
-        "pull_to": 0.18,
+        "pull_to": 0.19,
         "item_approach": 0.08,
+        "safe_height": 0.4,            # TCP above the table between the drawer and the item
         "drop": 0.012,                 # item bottom above the tray floor when released
+        "drop_depth": 0.045,           # item centre behind the front plate when released
+        "drop_approach": 0.15,         # the last part of the way down into the tray, straight
     }
 
   def instructions(self):
@@ -116,6 +127,9 @@ class PutInDrawer(base.Task):
                        f"open tray must clear the carcass), got {L}, {c['pull_to']}, {c['max_open']}")
     if L >= _DEPTH:
       raise ValueError(f"put_in_drawer: tray_length must be < the chest depth {_DEPTH}, got {L}")
+    if not c["item_half"] <= c["drop_depth"] <= L - 2 * _WALL_HALF - c["item_half"]:
+      raise ValueError(f"put_in_drawer: drop_depth must put the item inside the tray: item_half <= "
+                       f"drop_depth <= tray_length - {2 * _WALL_HALF} - item_half, got {c['drop_depth']}")
     fx, fy, fz = _FRONT_HALF
     height = _PLINTH + 3 * _SLOT + 0.02
     wood, front_rgba, metal = 'rgba="0.55 0.38 0.25 1"', 'rgba="0.72 0.55 0.38 1"', 'rgba="0.75 0.75 0.8 1"'
@@ -223,36 +237,42 @@ class PutInDrawer(base.Task):
     tcp = data.site_xpos[self._tcp]
     tcp_rot = data.site_xmat[self._tcp].reshape(3, 3)
     tcp_quat = robot.mat_to_quat(tcp_rot)
-    # Opening the drawer (0-3).
+    # Opening the drawer (0-4).
     handle = data.xpos[self._handle[v]]
     out = -data.xmat[self._chest].reshape(3, 3)[:, 1]
     approach = -out
     side = _arm_frame.frame_quat(approach, jnp.array([-approach[1], approach[0], 0.0]))
     to_go = c["pull_to"] - self.opening(data)[v]
     pre, grasp, pull = handle + c["approach"] * out, handle - c["grasp_depth"] * out, tcp + to_go * out
-    # Picking the item (5-6).
+    # Picking the item (6-7).
     item = data.xpos[self._item]
     item_x = data.xmat[self._item].reshape(3, 3)[:, 0]
     item_yaw = jnp.arctan2(item_x[1], item_x[0])
-    down = base.top_down_quat(_arm_frame.closest_equivalent_yaw(item_yaw, natural, jnp.pi / 2))
+    # The finger axis (the hand's long side) along the drawers' axis: the hand then keeps its narrow
+    # side towards the chest and the open drawer beside the item while it goes down to it.
+    along = _arm_frame.closest_equivalent_yaw(jnp.arctan2(out[1], out[0]) + jnp.pi / 2, natural)
+    down = base.top_down_quat(_arm_frame.closest_equivalent_yaw(item_yaw, along, jnp.pi / 2))
     above = item + jnp.array([0.0, 0.0, c["item_approach"]])
-    # Dropping it in (7): the hand turned so that its x (thin side) points along the drawer's axis.
+    # Dropping it in (8-10): the hand turned so that its x (thin side) points along the drawer's axis.
     drawer = data.xpos[self._drawer[v]]
     drawer_rot = data.xmat[self._drawer[v]].reshape(3, 3)
     drop = drawer + drawer_rot @ jnp.array(
-        [0.0, c["tray_length"] / 2 - _WALL_HALF, _FLOOR_TOP + c["item_half"] + c["drop"]])
+        [0.0, c["drop_depth"], _FLOOR_TOP + c["item_half"] + c["drop"]])
     hand_yaw = jnp.arctan2(tcp_rot[1, 0], tcp_rot[0, 0])
     want = _arm_frame.closest_equivalent_yaw(jnp.arctan2(out[1], out[0]), natural)
     rot = _arm_frame.rotz(_arm_frame.wrap(want - hand_yaw))
     carry, carry_quat = drop + rot @ (tcp - item), robot.mat_to_quat(rot @ tcp_rot)
     lift = tcp + jnp.array([0.0, 0.0, c["item_approach"]])
 
+    over_drop = carry + jnp.array([0.0, 0.0, c["drop_approach"]])
     retreat = tcp + c["approach"] * out
+    rise = tcp.at[2].set(T + c["safe_height"])
 
-    kk = jnp.clip(k, 0, 8)
-    pos = jnp.stack([pre, grasp, pull, tcp, retreat, above, item, carry, lift])[kk]
-    quat = jnp.stack([side, side, tcp_quat, tcp_quat, tcp_quat, down, down, carry_quat, tcp_quat])[kk]
-    grip = jnp.array([1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0])[kk]
-    ignore = jnp.array([1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0])[kk]
+    kk = jnp.clip(k, 0, 11)
+    pos = jnp.stack([pre, grasp, pull, tcp, retreat, rise, above, item, rise, over_drop, carry, lift])[kk]
+    quat = jnp.stack([side, side, tcp_quat, tcp_quat, tcp_quat, tcp_quat, down, down, carry_quat,
+                      carry_quat, carry_quat, tcp_quat])[kk]
+    grip = jnp.array([1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0])[kk]
+    ignore = jnp.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 1.0])[kk]
     return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
                                       jnp.full(2, grip), jnp.full(2, ignore))
