@@ -1,5 +1,5 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
-sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons. (put_in_drawer, stack_blocks and drag_stick
+sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer. (stack_blocks and drag_stick
 are parked as envs/tasks/unimanual/*.py.wip, their tests in tests/test_tasks_unimanual_wip.py.wip:
 their experts are below the 95% bar; see the issue notes.)
 
@@ -34,7 +34,8 @@ from envs import scene as scene_lib
 from envs.tasks.unimanual import _arm_frame
 
 T = scene_lib.TABLE_HEIGHT
-TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons")
+TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
+         "put_in_drawer")
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 2                      # episodes per variation in a batch
 PENETRATION_TOL = 0.01         # deepest allowed overlap of two geoms in a keyframe state (m)
@@ -169,6 +170,8 @@ def test_registered_with_reference_templates():
   buttons = envs.instructions("push_buttons")
   assert len(buttons) == 15 and buttons[0] == "push the red button"
   assert "push the blue button, then the red button, then the green button" in buttons
+  assert envs.instructions("put_in_drawer") == tuple(
+      f"put the item in the {d} drawer" for d in ("top", "middle", "bottom"))
 
 
 # -------------------------------------------------------------------------------------------------
@@ -338,6 +341,31 @@ def test_push_buttons_success_needs_the_named_sequence_in_order(envs_by_task):
       short = times.copy()
       short[seq[-1]] = -1
       assert not _success(env, d, v, task_state=first(short)), f"variation {v}: the last one missing"
+
+
+def test_put_in_drawer_success_needs_the_item_released_in_the_named_drawer(envs_by_task):
+  env = envs_by_task["put_in_drawer"]
+  task = env.task
+  from envs.tasks.unimanual import put_in_drawer as mod
+  slot = task.bound.slot("item")
+  local = np.array([0.0, 0.5 * task.config["tray_length"], mod._FLOOR_TOP + task.config["item_half"]])
+  for v in range(3):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "the item starts on the table"
+    d.qpos[np.asarray(task._slide_adr)] = task.config["pull_to"]
+    for drawer in range(3):
+      mujoco.mj_forward(env.mj_model, d)
+      body = int(task._drawer[drawer])
+      pos = d.xpos[body] + d.xmat[body].reshape(3, 3) @ local
+      _set_free(env, d, "item", pos)
+      assert _success(env, d, v) == (drawer == v), f"variation {v}: item in drawer {drawer}"
+    mujoco.mj_forward(env.mj_model, d)
+    body = int(task._drawer[v])
+    pos = d.xpos[body] + d.xmat[body].reshape(3, 3) @ local
+    _set_free(env, d, "item", pos)
+    assert not _success(env, d, v, held=(slot, -1)), "still held over the tray"
+    _set_free(env, d, "item", pos + [0, 0, 0.1])
+    assert not _success(env, d, v), "above the tray, not in it"
 
 
 # -------------------------------------------------------------------------------------------------
