@@ -27,7 +27,10 @@ def tile_cameras(rgb: np.ndarray) -> np.ndarray:
 
 
 def camera_video(rgb_frames: np.ndarray, path: str, seconds_per_frame: float = 0.5) -> str:
-  """Writes a GIF of an episode: rgb_frames [T, C, H, W, 3] (one frame per keyframe)."""
+  """Writes a GIF of an episode: rgb_frames [T, C, H, W, 3], `seconds_per_frame` per keyframe. GIF
+  writers merge identical consecutive frames into one shown for longer (a keyframe that changed
+  nothing, e.g. one undone after the physics diverged), so the GIF may hold fewer than T frames; its
+  total duration is always T * seconds_per_frame (`video_keyframes` reads it back)."""
   from PIL import Image
 
   frames = [Image.fromarray(tile_cameras(f)) for f in np.asarray(rgb_frames)]
@@ -38,6 +41,15 @@ def camera_video(rgb_frames: np.ndarray, path: str, seconds_per_frame: float = 0
     frames[0].save(f, format="GIF", save_all=True, append_images=frames[1:],
                    duration=int(1000 * seconds_per_frame), loop=0)
   return str(fileio.atomic_write(path, write))
+
+
+def video_keyframes(path: str, seconds_per_frame: float = 0.5) -> int:
+  """How many keyframes a GIF written by `camera_video` shows (its total duration / the frame time)."""
+  from PIL import Image, ImageSequence
+
+  with Image.open(path) as im:
+    total_ms = sum(frame.info["duration"] for frame in ImageSequence.Iterator(im))
+  return round(total_ms / (1000 * seconds_per_frame))
 
 
 def heatmap_figure(voxels: np.ndarray, translation_logits: np.ndarray, path: str,

@@ -10,6 +10,7 @@ import pytest
 from PIL import Image
 
 from anybimanual_jax import evaluation
+from anybimanual_jax import visualization
 from experiments import evaluate
 from experiments import train as train_cli
 
@@ -44,8 +45,9 @@ def test_evaluate_cli_writes_tables_videos_and_figures(tiny_run, tiny_demo_root,
   assert rows[TASK]["episodes"] == 2 and rows[TASK]["ci_high"] > rows[TASK]["ci_low"]
   assert "Average" in rows and "Long" in rows
   for e in episodes:   # --videos = --batch: the one (recorded) batch gives the table and the GIFs
-    with Image.open(os.path.join(out, "videos", f"{TASK}_seed{e['seed']}.gif")) as im:
-      assert im.n_frames == e["steps"] + 1
+    gif = os.path.join(out, "videos", f"{TASK}_seed{e['seed']}.gif")
+    assert visualization.video_keyframes(gif) == e["steps"] + 1
+    with Image.open(gif) as im:
       assert im.size == (3 * 16, 2 * 16)   # six 16 x 16 cameras, 2 x 3 tiles
   assert os.path.getsize(os.path.join(out, "figures", f"{TASK}_heatmap.png")) > 1000
   with np.load(os.path.join(out, "introspection", f"{TASK}.npz")) as z:

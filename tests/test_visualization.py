@@ -21,6 +21,12 @@ def test_camera_video_and_heatmap(tmp_path):
   gif = visualization.camera_video(frames, str(tmp_path / "ep.gif"))
   with Image.open(gif) as im:
     assert im.n_frames == 3 and im.size == (24, 16)
+  assert visualization.video_keyframes(gif) == 3
+  # A keyframe that changed nothing: GIF merges the identical frames, the duration keeps the count.
+  still = visualization.camera_video(frames[[0, 0, 1, 2, 2]], str(tmp_path / "still.gif"))
+  with Image.open(still) as im:
+    assert im.n_frames == 3
+  assert visualization.video_keyframes(still) == 5
   v = 8
   voxels = np.zeros((v, v, v, 10))
   voxels[2, 3, 4, -1] = 1
