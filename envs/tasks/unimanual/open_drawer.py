@@ -33,24 +33,10 @@ from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
 from envs.tasks.unimanual import _arm_frame
+from envs.tasks.unimanual import _chest
 
 T = scene_lib.TABLE_HEIGHT
-DRAWERS = ("top", "middle", "bottom")
-_LEVEL = {"bottom": 0, "middle": 1, "top": 2}   # slot from the floor up
-
-# Chest geometry (chest frame: origin at the front face's bottom centre, x across, y into the chest).
-_HALF_WIDTH = 0.15
-_DEPTH = 0.24
-_PLINTH = 0.02          # height of the bottom rail below the lowest drawer
-_SLOT = 0.1             # height of one drawer slot
-_FRONT_HALF = (0.14, 0.006, 0.044)   # drawer front plate (x, y, z half extents)
-_HANDLE_RADIUS = 0.01
-_HANDLE_HALF_LENGTH = 0.026
-_STANDOFF = 0.035       # handle axis in front of the front plate's outer face
-
-
-def _slot_centre_z(level: int) -> float:
-  return _PLINTH + (level + 0.5) * _SLOT
+DRAWERS = _chest.DRAWERS
 
 
 @base.register
@@ -86,44 +72,19 @@ class OpenDrawer(base.Task):
     if not 0 < c["open_threshold"] < c["pull_to"] <= c["max_open"]:
       raise ValueError(f"open_drawer: need 0 < open_threshold < pull_to <= max_open, got "
                        f"{c['open_threshold']}, {c['pull_to']}, {c['max_open']}")
-    fx, fy, fz = _FRONT_HALF
-    height = _PLINTH + 3 * _SLOT + 0.02
-    wood, front_rgba, metal = 'rgba="0.55 0.38 0.25 1"', 'rgba="0.72 0.55 0.38 1"', 'rgba="0.75 0.75 0.8 1"'
-    drawers = []
-    for name in DRAWERS:
-      z = _slot_centre_z(_LEVEL[name])
-      hy = -(2 * fy + _STANDOFF)                     # handle axis, drawer frame (front face at y=0)
-      post_y = -(2 * fy + _STANDOFF) / 2
-      post_hy = (2 * fy + _STANDOFF) / 2 - 0.004
-      drawers.append(f"""
-      <body name="drawer_{name}" pos="0 0 {z:g}">
-        <joint name="drawer_{name}_slide" type="slide" axis="0 -1 0" range="0 {c['max_open']:g}"
-               damping="{c['drawer_damping']:g}" armature="0.05"/>
-        <geom name="drawer_{name}_front" class="furniture" type="box" pos="0 {-fy:g} 0"
-              size="{fx:g} {fy:g} {fz:g}" mass="0.3" {front_rgba}/>
+    fx, _, fz = _chest.FRONT_HALF
+    wood = _chest.WOOD
+
+    def tray(name):   # visual only: nothing goes into these drawers
+      return f"""
         <geom name="drawer_{name}_bottom" class="visual" type="box" pos="0 {0.11:g} {-fz + 0.005:g}"
               size="{fx - 0.01:g} 0.11 0.005" mass="0.1" {wood}/>
         <geom name="drawer_{name}_side_l" class="visual" type="box" pos="{-fx + 0.006:g} 0.11 {-0.01:g}"
               size="0.006 0.11 {fz - 0.01:g}" mass="0.05" {wood}/>
         <geom name="drawer_{name}_side_r" class="visual" type="box" pos="{fx - 0.006:g} 0.11 {-0.01:g}"
-              size="0.006 0.11 {fz - 0.01:g}" mass="0.05" {wood}/>
-        <geom name="drawer_{name}_post_t" class="visual" type="box"
-              pos="0 {post_y:g} {_HANDLE_HALF_LENGTH:g}" size="0.006 {post_hy:g} 0.005" {metal}/>
-        <geom name="drawer_{name}_post_b" class="visual" type="box"
-              pos="0 {post_y:g} {-_HANDLE_HALF_LENGTH:g}" size="0.006 {post_hy:g} 0.005" {metal}/>
-        <body name="drawer_{name}_handle" pos="0 {hy:g} 0">
-          <geom name="drawer_{name}_handle_geom" class="furniture" type="capsule"
-                fromto="0 0 {-_HANDLE_HALF_LENGTH:g} 0 0 {_HANDLE_HALF_LENGTH:g}"
-                size="{_HANDLE_RADIUS:g}" mass="0.05" {metal}/>
-        </body>
-      </body>""")
-    body = f"""
-    <body name="chest" pos="0 0 {T}">
-      {_arm_frame.placement_joints("chest")}
-      <geom name="chest_carcass" class="furniture" type="box" pos="0 {_DEPTH / 2 + 0.002:g} {height / 2:g}"
-            size="{_HALF_WIDTH:g} {_DEPTH / 2:g} {height / 2:g}" mass="20" {wood}/>
-      {"".join(drawers)}
-    </body>"""
+              size="0.006 0.11 {fz - 0.01:g}" mass="0.05" {wood}/>"""
+
+    body = _chest.chest_body(T, c["max_open"], c["drawer_damping"], tray)
     return scene_lib.TaskAssets(worldbody=body, graspable=tuple(f"drawer_{n}_handle" for n in DRAWERS))
 
   def bind(self, bound):

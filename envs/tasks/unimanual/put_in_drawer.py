@@ -57,30 +57,17 @@ from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
 from envs.tasks.unimanual import _arm_frame
+from envs.tasks.unimanual import _chest
 
 T = scene_lib.TABLE_HEIGHT
-DRAWERS = ("top", "middle", "bottom")
-_LEVEL = {"bottom": 0, "middle": 1, "top": 2}   # slot from the floor up
+DRAWERS = _chest.DRAWERS
 
-# Chest geometry (chest frame: origin at the front face's bottom centre, x across, y into the chest).
-_HALF_WIDTH = 0.15
-_DEPTH = 0.24
-_PLINTH = 0.02
-_SLOT = 0.1
-_FRONT_HALF = (0.14, 0.006, 0.044)   # drawer front plate half extents
-_HANDLE_RADIUS = 0.01
-_HANDLE_HALF_LENGTH = 0.026
-_STANDOFF = 0.035                    # handle axis in front of the front plate's outer face
 # Tray (drawer frame: origin at the slot centre on the front plate's inner face, y into the chest).
 _TRAY_HALF_WIDTH = 0.13
 _FLOOR_HALF = 0.004
 _WALL_HALF = 0.004
 _WALL_HEIGHT = 0.04                  # above the floor's top
-_FLOOR_TOP = -_FRONT_HALF[2] + 2 * _FLOOR_HALF
-
-
-def _slot_centre_z(level: int) -> float:
-  return _PLINTH + (level + 0.5) * _SLOT
+_FLOOR_TOP = -_chest.FRONT_HALF[2] + 2 * _FLOOR_HALF
 
 
 @base.register
@@ -125,28 +112,17 @@ class PutInDrawer(base.Task):
     if not L + 2 * _WALL_HALF < c["pull_to"] <= c["max_open"]:
       raise ValueError(f"put_in_drawer: need tray_length + {2 * _WALL_HALF} < pull_to <= max_open (the "
                        f"open tray must clear the carcass), got {L}, {c['pull_to']}, {c['max_open']}")
-    if L >= _DEPTH:
-      raise ValueError(f"put_in_drawer: tray_length must be < the chest depth {_DEPTH}, got {L}")
+    if L >= _chest.DEPTH:
+      raise ValueError(f"put_in_drawer: tray_length must be < the chest depth {_chest.DEPTH}, got {L}")
     if not c["item_half"] <= c["drop_depth"] <= L - 2 * _WALL_HALF - c["item_half"]:
       raise ValueError(f"put_in_drawer: drop_depth must put the item inside the tray: item_half <= "
                        f"drop_depth <= tray_length - {2 * _WALL_HALF} - item_half, got {c['drop_depth']}")
-    fx, fy, fz = _FRONT_HALF
-    height = _PLINTH + 3 * _SLOT + 0.02
-    wood, front_rgba, metal = 'rgba="0.55 0.38 0.25 1"', 'rgba="0.72 0.55 0.38 1"', 'rgba="0.75 0.75 0.8 1"'
     tw, wh, wt = _TRAY_HALF_WIDTH, _WALL_HEIGHT, _WALL_HALF
+    fz, wood = _chest.FRONT_HALF[2], _chest.WOOD
     wall_z = _FLOOR_TOP + wh / 2
-    drawers = []
-    for name in DRAWERS:
-      z = _slot_centre_z(_LEVEL[name])
-      hy = -(2 * fy + _STANDOFF)
-      post_y = hy / 2
-      post_hy = -hy / 2 - 0.004
-      drawers.append(f"""
-      <body name="drawer_{name}" pos="0 0 {z:g}">
-        <joint name="drawer_{name}_slide" type="slide" axis="0 -1 0" range="0 {c['max_open']:g}"
-               damping="{c['drawer_damping']:g}" armature="0.05"/>
-        <geom name="drawer_{name}_front" class="furniture" type="box" pos="0 {-fy:g} 0"
-              size="{fx:g} {fy:g} {fz:g}" mass="0.3" {front_rgba}/>
+
+    def tray(name):   # colliding floor and walls: the item lies in it
+      return f"""
         <geom name="drawer_{name}_floor" class="furniture" type="box" pos="0 {L / 2:g} {-fz + _FLOOR_HALF:g}"
               size="{tw:g} {L / 2:g} {_FLOOR_HALF:g}" mass="0.1" {wood}/>
         <geom name="drawer_{name}_side_l" class="furniture" type="box" pos="{-tw + wt:g} {L / 2:g} {wall_z:g}"
@@ -154,25 +130,10 @@ class PutInDrawer(base.Task):
         <geom name="drawer_{name}_side_r" class="furniture" type="box" pos="{tw - wt:g} {L / 2:g} {wall_z:g}"
               size="{wt:g} {L / 2:g} {wh / 2:g}" mass="0.05" {wood}/>
         <geom name="drawer_{name}_back" class="furniture" type="box" pos="0 {L - wt:g} {wall_z:g}"
-              size="{tw:g} {wt:g} {wh / 2:g}" mass="0.05" {wood}/>
-        <geom name="drawer_{name}_post_t" class="visual" type="box"
-              pos="0 {post_y:g} {_HANDLE_HALF_LENGTH:g}" size="0.006 {post_hy:g} 0.005" {metal}/>
-        <geom name="drawer_{name}_post_b" class="visual" type="box"
-              pos="0 {post_y:g} {-_HANDLE_HALF_LENGTH:g}" size="0.006 {post_hy:g} 0.005" {metal}/>
-        <body name="drawer_{name}_handle" pos="0 {hy:g} 0">
-          <geom name="drawer_{name}_handle_geom" class="furniture" type="capsule"
-                fromto="0 0 {-_HANDLE_HALF_LENGTH:g} 0 0 {_HANDLE_HALF_LENGTH:g}"
-                size="{_HANDLE_RADIUS:g}" mass="0.05" {metal}/>
-        </body>
-      </body>""")
+              size="{tw:g} {wt:g} {wh / 2:g}" mass="0.05" {wood}/>"""
+
     h = c["item_half"]
-    body = f"""
-    <body name="chest" pos="0 0 {T}">
-      {_arm_frame.placement_joints("chest")}
-      <geom name="chest_carcass" class="furniture" type="box" pos="0 {_DEPTH / 2 + 0.002:g} {height / 2:g}"
-            size="{_HALF_WIDTH:g} {_DEPTH / 2:g} {height / 2:g}" mass="20" {wood}/>
-      {"".join(drawers)}
-    </body>
+    body = _chest.chest_body(T, c["max_open"], c["drawer_damping"], tray) + f"""
     <body name="item" pos="0.2 0.4 {T + h:g}">
       <freejoint/>
       <geom name="item_geom" class="object" type="box" size="{h:g} {h:g} {h:g}" density="500"

@@ -1,0 +1,68 @@
+"""The chest of three drawers shared by open_drawer and put_in_drawer.
+
+Chest frame: origin at the front face's bottom centre, x across, y into the chest. The carcass is one
+solid box (`chest_carcass`, furniture). Each drawer `drawer_{name}` is a front plate (furniture) on a
+slide joint `drawer_{name}_slide` along the chest's outward normal (-y), range [0, max_open], with a
+vertical bar handle (`drawer_{name}_handle`, a graspable capsule body fixed to the drawer) on two
+visual posts standing off the front. What is behind the front plate (the tray) is the task's: a
+function of the drawer's name that returns its geoms, in the drawer frame (origin at the slot centre
+on the front plate's inner face).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+from envs.tasks.unimanual import _arm_frame
+
+DRAWERS = ("top", "middle", "bottom")
+LEVEL = {"bottom": 0, "middle": 1, "top": 2}   # slot from the floor up
+
+HALF_WIDTH = 0.15
+DEPTH = 0.24
+PLINTH = 0.02          # height of the bottom rail below the lowest drawer
+SLOT = 0.1             # height of one drawer slot
+FRONT_HALF = (0.14, 0.006, 0.044)   # drawer front plate (x, y, z half extents)
+HANDLE_RADIUS = 0.01
+HANDLE_HALF_LENGTH = 0.026
+STANDOFF = 0.035       # handle axis in front of the front plate's outer face
+
+WOOD = 'rgba="0.55 0.38 0.25 1"'
+FRONT_RGBA = 'rgba="0.72 0.55 0.38 1"'
+METAL = 'rgba="0.75 0.75 0.8 1"'
+
+
+def slot_centre_z(level: int) -> float:
+  return PLINTH + (level + 0.5) * SLOT
+
+
+def chest_body(table_height: float, max_open: float, damping: float, tray: Callable[[str], str]) -> str:
+  """MJCF of the `chest` body (on placement joints, see _arm_frame) with its three drawers."""
+  fx, fy, fz = FRONT_HALF
+  height = PLINTH + 3 * SLOT + 0.02
+  hy = -(2 * fy + STANDOFF)                     # handle axis, drawer frame (front face at y=0)
+  post_y, post_hy = hy / 2, -hy / 2 - 0.004
+  drawers = []
+  for name in DRAWERS:
+    drawers.append(f"""
+      <body name="drawer_{name}" pos="0 0 {slot_centre_z(LEVEL[name]):g}">
+        <joint name="drawer_{name}_slide" type="slide" axis="0 -1 0" range="0 {max_open:g}"
+               damping="{damping:g}" armature="0.05"/>
+        <geom name="drawer_{name}_front" class="furniture" type="box" pos="0 {-fy:g} 0"
+              size="{fx:g} {fy:g} {fz:g}" mass="0.3" {FRONT_RGBA}/>{tray(name)}
+        <geom name="drawer_{name}_post_t" class="visual" type="box"
+              pos="0 {post_y:g} {HANDLE_HALF_LENGTH:g}" size="0.006 {post_hy:g} 0.005" {METAL}/>
+        <geom name="drawer_{name}_post_b" class="visual" type="box"
+              pos="0 {post_y:g} {-HANDLE_HALF_LENGTH:g}" size="0.006 {post_hy:g} 0.005" {METAL}/>
+        <body name="drawer_{name}_handle" pos="0 {hy:g} 0">
+          <geom name="drawer_{name}_handle_geom" class="furniture" type="capsule"
+                fromto="0 0 {-HANDLE_HALF_LENGTH:g} 0 0 {HANDLE_HALF_LENGTH:g}"
+                size="{HANDLE_RADIUS:g}" mass="0.05" {METAL}/>
+        </body>
+      </body>""")
+  return f"""
+    <body name="chest" pos="0 0 {table_height}">
+      {_arm_frame.placement_joints("chest")}
+      <geom name="chest_carcass" class="furniture" type="box" pos="0 {DEPTH / 2 + 0.002:g} {height / 2:g}"
+            size="{HALF_WIDTH:g} {DEPTH / 2:g} {height / 2:g}" mass="20" {WOOD}/>
+      {"".join(drawers)}
+    </body>"""
