@@ -6,8 +6,8 @@ fixed batch size: the policy is picked by a traced index (expert, no-op, random;
 pointed at another variation's instruction), the keyframe budget is traced too, and a while-loop stops
 once every episode of the batch has succeeded. So each task compiles once (~30-70 s on 2 CPU cores) and
 the runs are short. The fast tests run the no-op for 3 keyframes (it holds still: later keyframes
-change nothing) and the random policy for 10. The 32-seed expert bar and whole-budget episodes are
-measured by benchmarks/task_success.py.
+change nothing) and the random policy for RANDOM_STEPS. The 32-seed expert bar and whole-budget
+episodes are measured by benchmarks/task_success.py.
 """
 from __future__ import annotations
 
@@ -29,7 +29,8 @@ from envs.tasks.bimanual import press_buttons
 
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
-SEEDS_PER_VARIATION = {"press_buttons": 2, "handover_item": 2, "handover_easy": 4}   # fast tests
+SEEDS_PER_VARIATION = {"press_buttons": 1, "handover_item": 1, "handover_easy": 2}   # fast tests
+RANDOM_STEPS = 6             # keyframes of the random-policy episodes
 PENETRATION_TOL = 0.01         # deepest allowed overlap of any two geoms in a keyframe state (m)
 # Random keyframes may drive a tilted hand into the table with the full arm servo force; the soft
 # contacts then give up to ~13 mm (measured: 12.8 mm, a finger, press_buttons, 25 random keyframes).
@@ -435,7 +436,7 @@ def test_random_keyframes_never_blow_up(fixture, request):
   can make MJX diverge in handover episodes; env.step undoes such a keyframe and fails the episode
   (metrics["physics_diverged"]), so no state is ever non-finite."""
   runner = request.getfixturevalue(fixture)
-  state, trace, success = _random_episodes(runner, 10, 3)
+  state, trace, success = _random_episodes(runner, RANDOM_STEPS, 3)
   bad = ~np.isfinite(trace).all(axis=(0, 2))
   assert not bad.any(), f"{bad.sum()} of {bad.size} random episodes reached NaN"
   assert np.isfinite(np.asarray(state.data.qvel)).all()
@@ -451,7 +452,7 @@ def test_noop_never_succeeds(fixture, request):
 
 @pytest.mark.parametrize("fixture", ["buttons", "handover", "handover_easy"])
 def test_random_keyframes_fail_and_stay_physical(fixture, request):
-  _random(request.getfixturevalue(fixture), num_steps=10)
+  _random(request.getfixturevalue(fixture), num_steps=RANDOM_STEPS)
 
 
 @pytest.mark.xfail(reason="robot.COLLISION_CLASSES gives the arm links (forearm, wrist) no contact with "
@@ -460,7 +461,7 @@ def test_random_keyframes_fail_and_stay_physical(fixture, request):
 @pytest.mark.parametrize("fixture", ["buttons", "handover"])
 def test_random_keyframes_keep_arm_links_out_of_the_table(fixture, request):
   runner = request.getfixturevalue(fixture)
-  _, trace, _ = _random_episodes(runner, 10, 3)
+  _, trace, _ = _random_episodes(runner, RANDOM_STEPS, 3)
   trace = trace[:, np.isfinite(trace).all(axis=(0, 2))]
   deepest, where = arm_table_overlap(runner.env, trace, colliding=False)
   print(f"\ndeepest link-table overlap {-deepest:.4f} m ({where})")

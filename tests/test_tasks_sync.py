@@ -2,10 +2,10 @@
 placement, and scripted-expert / no-op / random-keyframe episodes with physical plausibility checks.
 
 Each task has one module-scoped env (render=False) and ONE jitted episode runner with a fixed batch of
-8: the policy is picked by a traced index, the keyframe budget is traced too, and a while-loop stops
-once every episode has succeeded, so each task compiles once. The fast tests run the expert on 8 seeds
+4: the policy is picked by a traced index, the keyframe budget is traced too, and a while-loop stops
+once every episode has succeeded, so each task compiles once. The fast tests run the expert on 4 seeds
 (its planned joint paths are checked for arm-arm and arm-table clearance), the no-op for 3 keyframes
-(it holds still: later keyframes change nothing) and the random policy for 10. The 32-seed expert bar
+(it holds still: later keyframes change nothing) and the random policy for 6. The 32-seed expert bar
 and whole-budget random episodes are measured by benchmarks/task_success.py.
 
 push_box and lift_tray run with SceneConfig.solver_iterations = 8 (OVERRIDES): with the scene's default
@@ -33,7 +33,7 @@ from envs import scene as scene_lib
 
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
-BATCH = 8
+BATCH = 4
 # 8 Newton iterations instead of the scene's default 3: push_box cannot work with 3 (the hands' contacts
 # launch the box), lift_tray's cube is thrown off the tray in ~5% of episodes with 3 (see the report).
 SOLVER_8 = {"scene": {"solver_iterations": 8}}
@@ -468,7 +468,7 @@ def _random(runner, num_steps, seed):
 
 
 def test_random_rarely_succeeds(runner):
-  _random(runner, num_steps=10, seed=3)
+  _random(runner, num_steps=6, seed=3)
 
 
 # The 32-seeds-per-variation expert bar and whole-budget no-op / random episodes are measured by

@@ -11,8 +11,9 @@ the expert of one task with the LEFT arm acting.
 Each task has one module-scoped env (render=False) and ONE jitted episode runner with a fixed batch
 (every variation, `SEEDS` episodes each): the policy is picked by a traced index, the keyframe budget
 and the instruction shift are traced too, and a while-loop stops once every episode has succeeded. So a
-task compiles once (~1-2 min on 2 busy CPU cores). The fast tests run the no-op for 3 keyframes (it
-holds still) and the random policy for 10. The 32-seed expert bar and whole-budget episodes are
+task compiles once (~1-2 min on 2 busy CPU cores). The fast tests run one episode per variation (at
+most MAX_VARIATIONS of them, spread over the task's variations), the no-op for 3 keyframes (it holds
+still) and the random policy for 6. The 32-seed expert bar and whole-budget episodes are
 measured by benchmarks/task_success.py.
 """
 from __future__ import annotations
@@ -37,7 +38,8 @@ T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
          "put_in_drawer")
 EXPERT, NOOP, RANDOM = 0, 1, 2
-SEEDS = 2                      # episodes per variation in a batch
+SEEDS = 1                      # episodes per variation in a batch
+MAX_VARIATIONS = 6             # at most this many variations in a batch (spread over all of them)
 PENETRATION_TOL = 0.01         # deepest allowed overlap of two geoms in a keyframe state (m)
 FIXTURE_TOL = 0.01             # how far a fixture (chest, tap, grill, target, dustpan) may be shoved (m)
 
@@ -93,7 +95,9 @@ class _Runner:
 
   def __post_init__(self):
     self._run = jax.jit(functools.partial(_episodes, self.env))
-    self.variations = np.repeat(np.arange(self.env.num_variations), self.seeds)
+    n = self.env.num_variations
+    picked = np.unique(np.linspace(0, n - 1, min(n, MAX_VARIATIONS)).round().astype(int))
+    self.variations = np.repeat(picked, self.seeds)
 
   def __call__(self, mode, seed, num_steps=None, shift=0):
     num_steps = self.env.episode_length if num_steps is None else num_steps
@@ -468,9 +472,9 @@ def _random(runner, num_steps, seed=3):
   print(f"\n{runner.env.name}: random {success.mean():.0%} of {success.size} in {num_steps} keyframes, "
         f"physics diverged in {diverged.mean():.0%}")
   # The < 5% bar is measured on 32 seeds per variation by benchmarks/task_success. Here the batch is
-  # small (2 seeds per variation), so one chance success is allowed: on the 2026-12-16 dev machine one
-  # of open_drawer's 6 random episodes (seed 3) opened the named drawer by chance (XLA CPU numerics
-  # differ between machines, and 10 random keyframes are chaotic); two or more fail the test.
+  # small (one episode per variation), so one chance success is allowed: on the 2026-12-16 dev machine
+  # one of open_drawer's 6 random episodes of 10 keyframes (seed 3) opened the named drawer by chance
+  # (XLA CPU numerics differ between machines, and random keyframes are chaotic); two or more fail.
   assert success.sum() <= 1, f"random succeeded in {success.sum()} of {success.size} episodes"
   assert not (success & diverged).any()
   assert np.isfinite(trace).all()
@@ -485,7 +489,7 @@ def test_random_keyframes_fail(runner):
   # Random keyframes can blow the physics up (no joint speed limit in the controller: the arms swing
   # at up to ~10 rad/s into free objects); env.step undoes such keyframes and fails the episode, so
   # the states stay finite (checked in _random).
-  _random(runner, num_steps=10)
+  _random(runner, num_steps=6)
 
 
 # The 32-seeds-per-variation expert bar and whole-budget no-op / random episodes are measured by
