@@ -46,20 +46,28 @@ def _envs_source_hash() -> str:
 
 
 def make_tiny_demos(root) -> dict:
-  """Generates (or reuses) the tiny demo dataset under `root`; returns {task: (episodes, manifest)}."""
+  """Generates (or reuses) the tiny demo dataset under `root`; returns {task: (episodes, manifest)}.
+
+  Under pytest-xdist the workers share `root`: a lock file makes one of them generate it while the
+  others wait, then read it.
+  """
+  import fcntl
   from envs import demos
   from experiments import generate_demos
+  os.makedirs(str(root), exist_ok=True)
   out = {}
-  for task in TINY_DEMO_TASKS:
-    task_dir = os.path.join(str(root), task)
-    try:
-      complete = len(demos.read_manifest(task_dir)["episodes"]) >= TINY_DEMO_EPISODES
-    except (FileNotFoundError, ValueError):
-      complete = False
-    if not complete:
-      generate_demos.generate_task(task, TINY_DEMO_EPISODES, str(root), TINY_DEMO_IMAGE,
-                                   batch_size=TINY_DEMO_EPISODES)
-    out[task] = demos.load_task(task_dir, max_episodes=TINY_DEMO_EPISODES)
+  with open(os.path.join(str(root), ".lock"), "w") as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    for task in TINY_DEMO_TASKS:
+      task_dir = os.path.join(str(root), task)
+      try:
+        complete = len(demos.read_manifest(task_dir)["episodes"]) >= TINY_DEMO_EPISODES
+      except (FileNotFoundError, ValueError):
+        complete = False
+      if not complete:
+        generate_demos.generate_task(task, TINY_DEMO_EPISODES, str(root), TINY_DEMO_IMAGE,
+                                     batch_size=TINY_DEMO_EPISODES)
+      out[task] = demos.load_task(task_dir, max_episodes=TINY_DEMO_EPISODES)
   return out
 
 
@@ -82,3 +90,19 @@ def tiny_demo_root(request, tmp_path_factory):
 def tiny_demos(tiny_demo_root):
   """{task: (episodes, manifest)} of the tiny real demo dataset."""
   return make_tiny_demos(tiny_demo_root)
+
+
+# --------------------------------------------------------------------------------------------------
+# pytest-xdist (the README's test command runs `-n 2 --dist loadgroup`): tests that share compiled
+# functions run on the same worker. One group per test module; the modules whose module-scoped `runner`
+# fixture is parametrised by task (one compiled episode runner per task) get one group per task.
+
+def pytest_collection_modifyitems(items):
+  for item in items:
+    if item.get_closest_marker("xdist_group") is not None:
+      continue
+    group = item.module.__name__
+    callspec = getattr(item, "callspec", None)
+    if callspec is not None and "runner" in callspec.params:
+      group += f"[{callspec.params['runner']}]"
+    item.add_marker(pytest.mark.xdist_group(group))
