@@ -99,8 +99,6 @@ def tiny_demos(tiny_demo_root):
 
 def pytest_collection_modifyitems(items):
   for item in items:
-    if item.get_closest_marker("xdist_group") is not None:
-      continue
     group = item.module.__name__
     callspec = getattr(item, "callspec", None)
     if callspec is not None and "runner" in callspec.params:

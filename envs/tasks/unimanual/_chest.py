@@ -16,6 +16,8 @@ from envs.tasks.unimanual import _arm_frame
 
 DRAWERS = ("top", "middle", "bottom")
 LEVEL = {"bottom": 0, "middle": 1, "top": 2}   # slot from the floor up
+HANDLES = tuple(f"drawer_{n}_handle" for n in DRAWERS)   # graspable bodies, in DRAWERS order
+SLIDES = tuple(f"drawer_{n}_slide" for n in DRAWERS)     # slide joints, in DRAWERS order
 
 HALF_WIDTH = 0.15
 DEPTH = 0.24

@@ -85,14 +85,14 @@ class OpenDrawer(base.Task):
               size="0.006 0.11 {fz - 0.01:g}" mass="0.05" {wood}/>"""
 
     body = _chest.chest_body(T, c["max_open"], c["drawer_damping"], tray)
-    return scene_lib.TaskAssets(worldbody=body, graspable=tuple(f"drawer_{n}_handle" for n in DRAWERS))
+    return scene_lib.TaskAssets(worldbody=body, graspable=_chest.HANDLES)
 
   def bind(self, bound):
     super().bind(bound)
     self.frame = _arm_frame.arm_frame(self, bound)
     self._placement = _arm_frame.placement_qpos(bound, "chest")
-    self._slide_adr = jnp.array([bound.joint_qpos(f"drawer_{n}_slide") for n in DRAWERS])
-    self._handle = jnp.array([bound.body(f"drawer_{n}_handle") for n in DRAWERS])
+    self._slide_adr = jnp.array([bound.joint_qpos(j) for j in _chest.SLIDES])
+    self._handle = jnp.array([bound.body(b) for b in _chest.HANDLES])
     self._chest = bound.body("chest")
     self._tcp = int(bound.index.tcp_site[robot.ARMS.index(self.frame.arm)])
 

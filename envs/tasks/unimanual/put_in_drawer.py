@@ -140,15 +140,15 @@ class PutInDrawer(base.Task):
             rgba="0.9 0.75 0.2 1"/>
     </body>"""
     return scene_lib.TaskAssets(worldbody=body,
-                                graspable=("item",) + tuple(f"drawer_{n}_handle" for n in DRAWERS))
+                                graspable=("item",) + _chest.HANDLES)
 
   def bind(self, bound):
     super().bind(bound)
     self.frame = _arm_frame.arm_frame(self, bound)
     self._placement = _arm_frame.placement_qpos(bound, "chest")
-    self._slide_adr = jnp.array([bound.joint_qpos(f"drawer_{n}_slide") for n in DRAWERS])
+    self._slide_adr = jnp.array([bound.joint_qpos(j) for j in _chest.SLIDES])
     self._drawer = jnp.array([bound.body(f"drawer_{n}") for n in DRAWERS])
-    self._handle = jnp.array([bound.body(f"drawer_{n}_handle") for n in DRAWERS])
+    self._handle = jnp.array([bound.body(b) for b in _chest.HANDLES])
     self._chest = bound.body("chest")
     self._item = bound.body("item")
     self._item_qpos = bound.free_qpos("item")
