@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -99,23 +100,25 @@ def model_policy(predict: PredictFn, params, spec: VoxelSpec, lang_tokens: jax.A
     lang_tokens, lang_mask: [num_variations, L, D] / [num_variations, L]: the task's instructions.
     acting_arm: None for bimanual networks; 0/1 for a unimanual PerAct.
   """
-  lang_tokens, lang_mask = jnp.asarray(lang_tokens), jnp.asarray(lang_mask)
+  bound = functools.partial(_model_policy, predict, spec, acting_arm)
+  # A pytree policy: the parameters and instructions are arguments of the compiled rollout, not
+  # constants in it (see `make_runner`).
+  return jax.tree_util.Partial(bound, params, jnp.asarray(lang_tokens), jnp.asarray(lang_mask))
 
-  def policy(env, state, rng):
-    del env, rng
-    voxels = voxelize_observation(state.obs, spec)
-    proprio = state.obs["proprio"]
-    proprio = proprio.reshape(-1) if acting_arm is None else proprio[acting_arm]
-    var = state.info["variation"]
-    obs = model_config.Observation(voxels[None], proprio[None], lang_tokens[var][None],
-                                   lang_mask[var][None])
-    greedy = peract.greedy_action(predict(params, obs))
-    if acting_arm is None:
-      return undiscretize(jax.tree.map(lambda x: x[:, 0], greedy), spec)        # [2, 9]
-    arm_action = undiscretize(jax.tree.map(lambda x: x[0], greedy), spec)       # [9]
-    return jnp.zeros((2, 9), jnp.float32).at[acting_arm].set(arm_action)
 
-  return policy
+def _model_policy(predict, spec, acting_arm, params, lang_tokens, lang_mask, env, state, rng):
+  del env, rng
+  voxels = voxelize_observation(state.obs, spec)
+  proprio = state.obs["proprio"]
+  proprio = proprio.reshape(-1) if acting_arm is None else proprio[acting_arm]
+  var = state.info["variation"]
+  obs = model_config.Observation(voxels[None], proprio[None], lang_tokens[var][None],
+                                 lang_mask[var][None])
+  greedy = peract.greedy_action(predict(params, obs))
+  if acting_arm is None:
+    return undiscretize(jax.tree.map(lambda x: x[:, 0], greedy), spec)        # [2, 9]
+  arm_action = undiscretize(jax.tree.map(lambda x: x[0], greedy), spec)       # [9]
+  return jnp.zeros((2, 9), jnp.float32).at[acting_arm].set(arm_action)
 
 
 def discretized_expert_policy(spec: VoxelSpec):
@@ -143,16 +146,40 @@ def evaluation_seeds(num_episodes: int, seed_offset: int = EVAL_SEED_OFFSET) -> 
   return np.arange(seed_offset, seed_offset + num_episodes)
 
 
-def make_runner(env, policy, num_steps: int | None = None):
-  """Jitted `(seeds [B]) -> rollout dict` for one env and policy (compiled once per batch size)."""
+def as_pytree_policy(policy) -> jax.tree_util.Partial:
+  """`policy` as a pytree that a jitted function takes as an argument (a plain function becomes a
+  `jax.tree_util.Partial` without arrays)."""
+  return policy if isinstance(policy, jax.tree_util.Partial) else jax.tree_util.Partial(policy)
+
+
+class Runner(NamedTuple):
+  """`runner(seeds [B]) -> rollout dict`; `runner.lower(seeds)` lowers it (benchmarks compile it)."""
+  fn: Callable          # jitted (policy, seeds) -> rollout dict
+  policy: jax.tree_util.Partial
+
+  def __call__(self, seeds):
+    return self.fn(self.policy, seeds)
+
+  def lower(self, seeds):
+    return self.fn.lower(self.policy, seeds)
+
+
+def make_runner(env, policy, num_steps: int | None = None) -> Runner:
+  """The jitted episode runner of one env and policy (compiled once per batch size).
+
+  The policy's arrays (a model policy's parameters and instructions) are arguments of the compiled
+  rollout, not constants folded into it: its program does not depend on their values, so every
+  checkpoint of a run (and every run of a sweep point's shape) compiles the same program, which
+  JAX's compilation cache can reuse.
+  """
   from envs import rollout  # envs' public API (imports nothing from us)
 
   @jax.jit
-  def run(seeds):
+  def run(policy, seeds):
     keys = jax.vmap(jax.random.key)(seeds.astype(jnp.uint32))
     return rollout.rollout(env, policy, keys, seeds % env.num_variations, num_steps)
 
-  return run
+  return Runner(run, as_pytree_policy(policy))
 
 
 def evaluate_task(env, policy, num_episodes: int, batch_size: int = 50,

@@ -321,9 +321,11 @@ def record_first_batch(env, policy, batch: int, num_episodes: int,
     n = min(batch, num_episodes)
     seeds = evaluation.evaluation_seeds(n, seed_offset)
     padded = np.concatenate([seeds, np.full(batch - n, seeds[-1])])
-    run = jax.jit(lambda keys, var: rollout_lib.rollout(env, policy, keys, var, record_obs=True))
+    run = jax.jit(lambda policy, keys, var: rollout_lib.rollout(env, policy, keys, var,
+                                                                record_obs=True))
     keys = jax.vmap(jax.random.key)(jnp.asarray(padded, jnp.uint32))
-    out = jax.device_get(run(keys, jnp.asarray(padded % env.num_variations, jnp.int32)))
+    out = jax.device_get(run(evaluation.as_pytree_policy(policy), keys,
+                             jnp.asarray(padded % env.num_variations, jnp.int32)))
     records = [evaluation.EpisodeRecord(env.name, int(s), int(s % env.num_variations),
                                         int(out["steps"][b]), bool(out["success"][b]))
                for b, s in enumerate(seeds)]

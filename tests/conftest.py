@@ -12,6 +12,29 @@ import jax
 import pytest
 
 
+def pytest_configure(config):
+  """Turns on JAX's persistent compilation cache for the test run.
+
+  Many tests compile the same programs (an env's reset and step, a tiny model's train step) through
+  separate `jax.jit` wrappers, and the two pytest-xdist workers compile the same ones again; XLA's
+  compile of an MJX step takes 30-40 s on these CPUs. The cache lives in pytest's cache directory (so
+  a second local run reuses it), or with `-p no:cacheprovider` in a temporary directory that the
+  controller creates and its workers inherit through ANYBIMANUAL_TEST_JAX_CACHE.
+  """
+  path = os.environ.get("ANYBIMANUAL_TEST_JAX_CACHE")
+  if not path:
+    cache = getattr(config, "cache", None)
+    if cache is not None:
+      path = str(cache.mkdir("jax_compilation"))
+    else:
+      import tempfile
+      path = tempfile.mkdtemp(prefix="anybimanual-jax-cache-")
+    os.environ["ANYBIMANUAL_TEST_JAX_CACHE"] = path
+  jax.config.update("jax_compilation_cache_dir", path)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 @pytest.fixture(scope="session")
 def empty_env():
   """The `empty` task with tiny cameras; its jitted batched reset/step are shared by all env tests."""
@@ -71,17 +94,47 @@ def make_tiny_demos(root) -> dict:
   return out
 
 
+COMMITTED_TINY_DEMOS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fixtures", "tiny_demos")
+
+
+def _copy_committed_tiny_demos(root) -> bool:
+  """Copies the committed tiny demo set (tests/fixtures/tiny_demos) to `root` if it was generated from
+  the current envs sources (its SOURCE_HASH file); returns whether it did."""
+  import shutil
+  try:
+    with open(os.path.join(COMMITTED_TINY_DEMOS, "SOURCE_HASH")) as f:
+      committed = f.read().strip()
+  except FileNotFoundError:
+    return False
+  if committed != _envs_source_hash():
+    import warnings
+    warnings.warn(f"tests/fixtures/tiny_demos is stale (made from envs sources {committed}, now "
+                  f"{_envs_source_hash()}): the tests regenerate it (minutes); refresh the committed "
+                  "copy with `python tests/conftest.py`")
+    return False
+  for task in TINY_DEMO_TASKS:
+    if not os.path.isdir(os.path.join(str(root), task)):
+      shutil.copytree(os.path.join(COMMITTED_TINY_DEMOS, task), os.path.join(str(root), task))
+  return True
+
+
 @pytest.fixture(scope="session")
 def tiny_demo_root(request, tmp_path_factory):
   """Directory of the tiny real demo dataset (press_buttons, handover_easy; 4 demos; 16 x 16).
 
-  Generating it compiles two tasks' expert rollouts (minutes on 2 CPU cores), so it is cached in
-  pytest's cache directory (or a temporary one with `-p no:cacheprovider`) under a hash of the envs
-  sources that it depends on: a changed env regenerates it.
+  Generating it compiles two tasks' expert rollouts (about 10 minutes on 2 CPU cores), so a copy is
+  committed (tests/fixtures/tiny_demos, with the hash of the envs sources it was made from) and used
+  while that hash matches; otherwise it is generated in pytest's cache directory (or a temporary one
+  with `-p no:cacheprovider`) under the hash: a changed env regenerates it.
   """
   cache = getattr(request.config, "cache", None)
   base = cache.mkdir("anybimanual_demos") if cache is not None else tmp_path_factory.mktemp("demos")
   root = base / _envs_source_hash()
+  os.makedirs(str(root), exist_ok=True)
+  import fcntl
+  with open(os.path.join(str(root), ".lock"), "w") as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    _copy_committed_tiny_demos(root)
   make_tiny_demos(root)
   return str(root)
 
@@ -104,3 +157,21 @@ def pytest_collection_modifyitems(items):
     if callspec is not None and "runner" in callspec.params:
       group += f"[{callspec.params['runner']}]"
     item.add_marker(pytest.mark.xdist_group(group))
+
+
+if __name__ == "__main__":
+  # Refreshes the committed tiny demo set: `python tests/conftest.py` (after changing envs/).
+  import shutil
+  import tempfile
+  parent = os.path.dirname(COMMITTED_TINY_DEMOS)
+  tmp = tempfile.mkdtemp(prefix=".tiny_demos-", dir=parent)
+  make_tiny_demos(tmp)
+  os.remove(os.path.join(tmp, ".lock"))
+  with open(os.path.join(tmp, "SOURCE_HASH"), "w") as f:
+    f.write(_envs_source_hash() + "\n")
+  old = COMMITTED_TINY_DEMOS + ".old"
+  if os.path.isdir(COMMITTED_TINY_DEMOS):
+    os.rename(COMMITTED_TINY_DEMOS, old)
+  os.rename(tmp, COMMITTED_TINY_DEMOS)
+  shutil.rmtree(old, ignore_errors=True)
+  print(f"wrote {COMMITTED_TINY_DEMOS} (envs sources {_envs_source_hash()})")

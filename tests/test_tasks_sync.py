@@ -34,6 +34,8 @@ from envs import scene as scene_lib
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
 BATCH = 4
+RESET_BATCH = 16   # initial states: the placement spread needs more seeds than an episode batch
+assert RESET_BATCH % BATCH == 0
 # 8 Newton iterations instead of the scene's default 3: push_box cannot work with 3 (the hands' contacts
 # launch the box), lift_tray's cube is thrown off the tray in ~5% of episodes with 3 (see the report).
 SOLVER_8 = {"scene": {"solver_iterations": 8}}
@@ -397,11 +399,12 @@ def test_initial_states_never_succeed_and_are_random(runner):
   """Reset states: no success whatever `held` says, objects placed differently per seed, resting on
   the table."""
   env = runner.env
-  reset = jax.jit(jax.vmap(env.reset))
-  state = reset(jax.random.split(jax.random.key(5), BATCH), jnp.zeros(BATCH, jnp.int32))
+  # RESET_BATCH reset states from the compiled runner (no keyframe run), BATCH per seed.
+  states = [runner(NOOP, seed=5 + i, num_steps=0)[0] for i in range(RESET_BATCH // BATCH)]
+  state = jax.tree.map(lambda *x: jnp.concatenate(x), *states)
   slots = range(-1, len(env.index.graspable_names))
   for held in [(a, b) for a in slots for b in slots]:
-    info = {**state.info, "held": jnp.broadcast_to(jnp.asarray(held, jnp.int32), (BATCH, 2))}
+    info = {**state.info, "held": jnp.broadcast_to(jnp.asarray(held, jnp.int32), (RESET_BATCH, 2))}
     assert not np.asarray(jax.vmap(env.task.success)(state.data, info)).any(), held
   bodies = [env.task.bound.body(n) for n in TASK_BODIES[env.name]]
   pos = np.asarray(state.data.xpos[:, bodies])                                        # [B, n, 3]
