@@ -68,21 +68,46 @@ def _envs_source_hash() -> str:
   return h.hexdigest()[:16]
 
 
-def make_tiny_demos(root) -> dict:
-  """Generates (or reuses) the tiny demo dataset under `root`; returns {task: (episodes, manifest)}.
+COMMITTED_TINY_DEMOS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fixtures", "tiny_demos")
 
-  Under pytest-xdist the workers share `root`: a lock file makes one of them generate it while the
+
+def _committed_tiny_demos_current() -> bool:
+  """Whether the committed tiny demo set (tests/fixtures/tiny_demos) was made from the current envs
+  sources (its SOURCE_HASH file); warns when it is stale."""
+  try:
+    with open(os.path.join(COMMITTED_TINY_DEMOS, "SOURCE_HASH")) as f:
+      committed = f.read().strip()
+  except FileNotFoundError:
+    return False
+  current = _envs_source_hash()
+  if committed != current:
+    import warnings
+    warnings.warn(f"tests/fixtures/tiny_demos is stale (made from envs sources {committed}, now "
+                  f"{current}): the tests regenerate it (minutes); refresh the committed copy with "
+                  "`python tests/conftest.py`")
+  return committed == current
+
+
+def make_tiny_demos(root, use_committed: bool = True) -> dict:
+  """Fills `root` with the tiny demo dataset (copied from the committed set while that is current,
+  else generated) unless it is there; returns {task: (episodes, manifest)}.
+
+  Under pytest-xdist the workers share `root`: a lock file makes one of them fill it while the
   others wait, then read it.
   """
   import fcntl
+  import shutil
   from envs import demos
   from experiments import generate_demos
   os.makedirs(str(root), exist_ok=True)
+  committed = use_committed and _committed_tiny_demos_current()
   out = {}
   with open(os.path.join(str(root), ".lock"), "w") as lock:
     fcntl.flock(lock, fcntl.LOCK_EX)
     for task in TINY_DEMO_TASKS:
       task_dir = os.path.join(str(root), task)
+      if committed and not os.path.isdir(task_dir):
+        shutil.copytree(os.path.join(COMMITTED_TINY_DEMOS, task), task_dir)
       try:
         complete = len(demos.read_manifest(task_dir)["episodes"]) >= TINY_DEMO_EPISODES
       except (FileNotFoundError, ValueError):
@@ -92,30 +117,6 @@ def make_tiny_demos(root) -> dict:
                                      batch_size=TINY_DEMO_EPISODES)
       out[task] = demos.load_task(task_dir, max_episodes=TINY_DEMO_EPISODES)
   return out
-
-
-COMMITTED_TINY_DEMOS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fixtures", "tiny_demos")
-
-
-def _copy_committed_tiny_demos(root) -> bool:
-  """Copies the committed tiny demo set (tests/fixtures/tiny_demos) to `root` if it was generated from
-  the current envs sources (its SOURCE_HASH file); returns whether it did."""
-  import shutil
-  try:
-    with open(os.path.join(COMMITTED_TINY_DEMOS, "SOURCE_HASH")) as f:
-      committed = f.read().strip()
-  except FileNotFoundError:
-    return False
-  if committed != _envs_source_hash():
-    import warnings
-    warnings.warn(f"tests/fixtures/tiny_demos is stale (made from envs sources {committed}, now "
-                  f"{_envs_source_hash()}): the tests regenerate it (minutes); refresh the committed "
-                  "copy with `python tests/conftest.py`")
-    return False
-  for task in TINY_DEMO_TASKS:
-    if not os.path.isdir(os.path.join(str(root), task)):
-      shutil.copytree(os.path.join(COMMITTED_TINY_DEMOS, task), os.path.join(str(root), task))
-  return True
 
 
 @pytest.fixture(scope="session")
@@ -130,11 +131,6 @@ def tiny_demo_root(request, tmp_path_factory):
   cache = getattr(request.config, "cache", None)
   base = cache.mkdir("anybimanual_demos") if cache is not None else tmp_path_factory.mktemp("demos")
   root = base / _envs_source_hash()
-  os.makedirs(str(root), exist_ok=True)
-  import fcntl
-  with open(os.path.join(str(root), ".lock"), "w") as lock:
-    fcntl.flock(lock, fcntl.LOCK_EX)
-    _copy_committed_tiny_demos(root)
   make_tiny_demos(root)
   return str(root)
 
@@ -165,7 +161,7 @@ if __name__ == "__main__":
   import tempfile
   parent = os.path.dirname(COMMITTED_TINY_DEMOS)
   tmp = tempfile.mkdtemp(prefix=".tiny_demos-", dir=parent)
-  make_tiny_demos(tmp)
+  make_tiny_demos(tmp, use_committed=False)
   os.remove(os.path.join(tmp, ".lock"))
   with open(os.path.join(tmp, "SOURCE_HASH"), "w") as f:
     f.write(_envs_source_hash() + "\n")
