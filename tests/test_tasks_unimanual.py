@@ -453,16 +453,19 @@ def test_expert_for_another_instruction_fails(runner):
   state, trace, success = runner(EXPERT, seed=1, num_steps=env.task.num_expert_steps, shift=1)
   assert not success.any(), f"{env.name}: the other instruction's expert succeeded: {success}"
   other = (np.asarray(state.info["variation"]) + 1) % env.num_variations
+  known_penetration = None     # the goal checks below still run; the xfail comes after them
+  try:
+    check_plausible(env, trace, state)
+  except AssertionError as e:
+    if env.name not in KNOWN_PENETRATION or "overlap" not in str(e):
+      raise
+    known_penetration = f"{KNOWN_PENETRATION[env.name]}: {e}"
   done = _other_variation_done(env, state, other)
   if done.mean() < 0.95 and env.name in WEAK_EXPERT:
     pytest.xfail(f"{WEAK_EXPERT[env.name]}: the other goal reached in {done.mean():.0%}")
   assert done.mean() >= 0.95, f"{env.name}: the other variation's goal was reached in {done.mean():.0%}"
-  try:
-    check_plausible(env, trace, state)
-  except AssertionError as e:
-    if env.name in KNOWN_PENETRATION and "overlap" in str(e):
-      pytest.xfail(f"{KNOWN_PENETRATION[env.name]}: {e}")
-    raise
+  if known_penetration:
+    pytest.xfail(known_penetration)
 
 
 def _noop(runner, num_steps, seed=2):
