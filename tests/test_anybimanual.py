@@ -321,9 +321,8 @@ def test_gradients_reach_both_modules(cfg, inputs, targets, full):
 @pytest.mark.slow
 @pytest.mark.parametrize("row", list(ab.ABLATIONS))
 def test_overfit_fixed_batch(cfg, inputs, targets, row):
-    """Each Table 2 row cuts BC + aux loss to 25% (the acceptance asks for 50%) within 300 Adam
-    steps on a fixed batch of 2 tasks x 2 keyframes. (The bar was 10% until 2026-12-16; these four
-    runs took ~400 worker-seconds of the CPU suite.)"""
+    """Each Table 2 row cuts BC + aux loss to 10% (the acceptance asks for 50%) within 300 Adam
+    steps on a fixed batch of 2 tasks x 2 keyframes."""
     obs, bank = inputs
     c = cfg.with_ablation(row)
     variables = _init_fn(c)(_key(0), obs, bank)
@@ -336,10 +335,10 @@ def test_overfit_fixed_batch(cfg, inputs, targets, row):
         loss = float(loss)
         assert np.isfinite(loss), f"{row}: loss not finite at step {i}"
         history.append(loss)
-        if loss <= 0.25 * history[0]:
+        if loss <= 0.1 * history[0]:
             break
     print(f"\n{row}: loss {history[0]:.2f} -> {history[-1]:.2f} in {len(history)} steps")
-    assert history[-1] <= 0.25 * history[0], (row, history[0], history[-1])
+    assert history[-1] <= 0.1 * history[0], (row, history[0], history[-1])
 
 
 # ---- configs and sizes ------------------------------------------------------------------------------
