@@ -141,7 +141,11 @@ class Env:
       qpos = qpos.at[idx.arm_qpos_adr[self.parked]].set(arm_q[self.parked])
     ctrl = d.ctrl.at[idx.arm_ctrl].set(arm_q)
     ctrl = ctrl.at[idx.finger_ctrl].set(robot.FINGER_MAX)
-    d = mjx.forward(m, d.replace(qpos=qpos, ctrl=ctrl))
+    # Kinematics only (poses of bodies, geoms, sites and cameras): everything reset's observation,
+    # the experts and the success checks read. The next mjx.step runs the full forward pass itself
+    # from (qpos, qvel, ctrl, qacc_warmstart), so the trajectory is the one after mjx.forward (up to
+    # float32 rounding); the XLA compile of a batched reset drops from ~40 s to ~10 s on 2 CPU cores.
+    d = mjx.camlight(m, mjx.com_pos(m, mjx.kinematics(m, d.replace(qpos=qpos, ctrl=ctrl))))
     info = {
         "rng": rng,
         "step": jnp.zeros((), jnp.int32),

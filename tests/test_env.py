@@ -72,6 +72,24 @@ def _rotation_angle(quat_a, quat_b):
   return 2 * np.arccos(np.clip(dot, -1, 1))
 
 
+def test_reset_keeps_kinematics_only_and_the_next_step_is_a_full_one(empty_env, empty_fns):
+  """reset computes only kinematics (poses), not mjx.forward: its poses equal forward's, and the step
+  after it is the same (up to rounding) as the step after a fully forwarded reset state."""
+  from mujoco import mjx
+  _, step = empty_fns
+  state = _reset(empty_fns, seed=3)
+  forwarded = jax.jit(jax.vmap(lambda d: mjx.forward(empty_env.mjx_model, d)))(state.data)
+  for field in ("xpos", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "cam_xpos", "cam_xmat"):
+    np.testing.assert_allclose(getattr(state.data, field), getattr(forwarded, field), atol=1e-5,
+                               err_msg=field)
+  action = jnp.broadcast_to(_topdown_action([0.25, -0.1, 0.9], [0.25, 0.1, 0.9]), (B, 2, 9))
+  out, out_forwarded = step(state, action), step(state.replace(data=forwarded), action)
+  # Equal up to float32 rounding (the two data differ in derived fields that mjx.step recomputes;
+  # some reach it at the last bit, 2026-12-17: 1.2e-7 in qpos).
+  np.testing.assert_allclose(out.data.qpos, out_forwarded.data.qpos, atol=1e-5)
+  np.testing.assert_allclose(out.data.qvel, out_forwarded.data.qvel, atol=1e-3)
+
+
 def test_controller_reaches_random_targets_without_nan(empty_fns, empty_env):
   """20 random reachable keyframes on a batch of 2: TCP within 1 cm and 5 degrees, never NaN."""
   _, step = empty_fns

@@ -419,3 +419,20 @@ def test_bf16_update_keeps_float32_params():
         assert {x.dtype for x in jax.tree_util.tree_leaves(tree) if x.ndim} == {jnp.dtype(jnp.float32)}
     assert metrics["loss"].shape == (config.train.updates_per_call,)
     assert metrics["loss"].dtype == jnp.float32
+
+
+def test_learning_rate_is_not_compiled_in():
+    """The learning rate and weight decay are optimizer state (optax.inject_hyperparams): runs that
+    differ only in them lower to the same program (one compile for a learning-rate sweep), and the
+    state carries each run's values."""
+    texts, states = [], []
+    for lr, wd in (("1e-3", "1e-6"), ("4e-3", "1e-5")):
+        config = common.apply_overrides(common.load_config(P2_CONFIG + ":tiny"),
+                                        [f"optim.learning_rate={lr}", f"optim.weight_decay={wd}"])
+        buf = train_lib._dummy_buffer(config)
+        state = jax.eval_shape(lambda b: train_lib.init_state(config, b), buf)
+        texts.append(jax.jit(lambda s, b: train_lib.train_steps(s, b, config)).lower(state, buf).as_text())
+        opt = train_lib.build_optimizer(config).init({"w": jnp.zeros(3)})
+        states.append([float(opt.hyperparams[k]) for k in ("learning_rate", "weight_decay")])
+    assert texts[0] == texts[1]
+    np.testing.assert_allclose(states, [[1e-3, 1e-6], [4e-3, 1e-5]], rtol=1e-6)

@@ -595,8 +595,14 @@ def _is_frozen(path: str, frozen: Sequence[str]) -> bool:
 
 
 def make_optimizer(config: OptimConfig) -> optax.GradientTransformation:
-    """LAMB (+ global-norm clipping if grad_clip > 0); parameters under `frozen` get zero updates."""
-    tx = optax.lamb(config.learning_rate, weight_decay=config.weight_decay)
+    """LAMB (+ global-norm clipping if grad_clip > 0); parameters under `frozen` get zero updates.
+
+    The learning rate and weight decay live in the optimizer state (optax.inject_hyperparams), not
+    in the compiled program: runs that differ only in them (a learning-rate sweep) share one compile
+    (and XLA's persistent compilation cache serves the later ones).
+    """
+    tx = optax.inject_hyperparams(optax.lamb)(learning_rate=config.learning_rate,
+                                              weight_decay=config.weight_decay)
     if config.grad_clip > 0:
         tx = optax.chain(optax.clip_by_global_norm(config.grad_clip), tx)
     if not config.frozen:
