@@ -51,6 +51,11 @@ def test_tasks_ask_for_the_solver_iterations_they_need():
   assert envs.load("push_box", render=False, scene={"solver_iterations": 5}).config.scene.solver_iterations == 5
 TASK_BODIES = {"push_box": ("box",), "lift_ball": ("ball",), "lift_tray": ("tray", "tray_item")}
 PENETRATION_TOL = 0.01     # deepest overlap of two colliding geoms in a keyframe state (m)
+# A body knocked off the table by random keyframes hits the floor at >= 3.8 m/s (free fall from the
+# table top), i.e. it travels 19 mm in one 5 ms physics step: the step of first contact may overlap the
+# floor that deep (discrete time, no continuous collision detection). Random episodes hold floor
+# contacts to this bound (2026-12-17, CPU: lift_ball's ball was 13.3 mm in the floor after one).
+FLOOR_IMPACT_TOL = float(np.sqrt(2 * 9.81 * scene_lib.TABLE_HEIGHT)) * scene_lib.SceneConfig().timestep
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
 REACH_TOL = 0.015          # an expert keyframe's TCP ends this close to its target (not blocked)
 
@@ -129,11 +134,12 @@ def _arm_pairs(m):
   return pairs
 
 
-def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, objects_calm=True):
+def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, objects_calm=True,
+                 floor_tol=PENETRATION_TOL):
   """Keyframe states [N, nq]: finite, task bodies above the floor (on or above the table if `on_table`),
-  no two colliding geoms (but arm-arm) overlapping by more than PENETRATION_TOL, no arm geom in the
-  table (unless `arms_in_table` is False), nothing fast at the end (only the arms if not
-  `objects_calm`)."""
+  no two colliding geoms (but arm-arm) overlapping by more than PENETRATION_TOL (contacts with the
+  floor: `floor_tol`), no arm geom in the table (unless `arms_in_table` is False), nothing fast at the
+  end (only the arms if not `objects_calm`)."""
   assert np.isfinite(qpos).all(), "NaN/inf in qpos"
   qvel = np.asarray(final_state.data.qvel)
   assert np.isfinite(qvel).all(), "NaN/inf in qvel"
@@ -143,12 +149,17 @@ def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, obj
   table = m.geom("table").id
   bodies = [m.body(n).id for n in TASK_BODIES[env.name]]
   fromto = np.zeros(6)
-  worst, where, worst_table = 0.0, None, 0.0
+  floor = m.geom("floor").id
+  worst, where, worst_table, worst_floor = 0.0, None, 0.0, 0.0
   for q in qpos:
     d.qpos[:] = q
     mujoco.mj_forward(m, d)
     for c in d.contact[:d.ncon]:
-      if not (c.geom1 in arms and c.geom2 in arms) and c.dist < worst:
+      if c.geom1 in arms and c.geom2 in arms:
+        continue
+      if floor in (c.geom1, c.geom2):
+        worst_floor = min(worst_floor, c.dist)
+      elif c.dist < worst:
         worst, where = c.dist, (m.geom(c.geom1).name, m.geom(c.geom2).name)
     for g in arms:
       worst_table = min(worst_table, mujoco.mj_geomDistance(m, d, g, table, 0.05, fromto))
@@ -161,6 +172,7 @@ def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, obj
           f"a task body left the table: {pos}")
       assert (pos[:, 2] > TABLE).all() and (pos[:, 2] < TABLE + 0.6).all(), f"task body at {pos}"
   assert worst > -PENETRATION_TOL, f"geoms overlap by {-worst:.4f} m at {where}"
+  assert worst_floor > -floor_tol, f"a geom is {-worst_floor:.4f} m in the floor"
   if arms_in_table:
     assert worst_table > -PENETRATION_TOL, f"an arm reaches {-worst_table:.4f} m into the table"
   if not objects_calm:
@@ -467,7 +479,7 @@ def _random(runner, num_steps, seed):
   # (6.8 cm, lift_ball; the arm links have no contact with the table, see test_tasks_handover's xfail
   # test_random_keyframes_keep_arm_links_out_of_the_table), and the arms, which the controller swings
   # with no joint speed limit, launch objects (a free body still at 40-45 (m|rad)/s at the end).
-  check_states(env, states, state, arms_in_table=False, objects_calm=False)
+  check_states(env, states, state, arms_in_table=False, objects_calm=False, floor_tol=FLOOR_IMPACT_TOL)
 
 
 def test_random_rarely_succeeds(runner):
