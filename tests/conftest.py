@@ -145,14 +145,19 @@ def tiny_demos(tiny_demo_root):
 # pytest-xdist (the README's test command runs `-n 2 --dist loadgroup`): tests that share compiled
 # functions run on the same worker. One group per test module; the modules whose module-scoped `runner`
 # fixture is parametrised by task (one compiled episode runner per task) get one group per task.
+# A group name must not end in ']': xdist reads the group from the node id's '@' suffix only when
+# that comes after the last ']' (a parametrised test's id), and otherwise schedules the test on its
+# own, so both workers compiled the same runner at once.
+
+def xdist_group(module: str, runner_param=None) -> str:
+  return module if runner_param is None else f"{module}--{runner_param}"
+
 
 def pytest_collection_modifyitems(items):
   for item in items:
-    group = item.module.__name__
     callspec = getattr(item, "callspec", None)
-    if callspec is not None and "runner" in callspec.params:
-      group += f"[{callspec.params['runner']}]"
-    item.add_marker(pytest.mark.xdist_group(group))
+    param = callspec.params.get("runner") if callspec is not None else None
+    item.add_marker(pytest.mark.xdist_group(xdist_group(item.module.__name__, param)))
 
 
 if __name__ == "__main__":
