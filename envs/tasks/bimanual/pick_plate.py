@@ -14,7 +14,14 @@ One arm must tilt the plate for the other to grasp it:
 Without the tilt the left hand's lower finger (and the hand) would have to go below the table top.
 
 Success: the plate's centre is at least `lift_height` above the table top (REFERENCE: "plate above a
-height").
+height"; RLBench2's LiftedCondition) and a gripper holds it (info["held"] has the plate's slot for
+either arm, RLBench's grasped object): a plate flung up, or falling, by other contacts is not picked
+up. Without the grasp condition random keyframes "succeeded" in 25% of the parked version's test
+episodes (2026-12-13).
+
+The scene runs 8 Newton iterations (`scene_defaults`): the right hand presses the plate's edge with
+its stiff position servo, and with the scene's default of 3 that contact does not converge: now and
+then the plate is launched or the physics diverges (2 of 8 expert episodes failed so, 2026-12-17, CPU).
 
 Expert keyframes (computed from the current state; the press point is fixed at reset):
   0. right: closed, over a lifted path, `approach_height` above the press point (`press_inset` inside
@@ -26,8 +33,8 @@ Expert keyframes (computed from the current state; the press point is fixed at r
   3. right: straight back (-y) and up, off the plate; the left holds;
   4. left: straight up by `lift`.
 
-The class is written for any "tilt the slab, pinch its raised edge" task: a subclass (pick_laptop)
-changes the assets and the slab's dimensions and keeps the expert.
+The class is written for any "tilt the slab, pinch its raised edge" task: a subclass (e.g. a
+pick_laptop, not written yet) would change the assets and the slab's dimensions and keep the expert.
 """
 from __future__ import annotations
 
@@ -48,6 +55,8 @@ class PickPlate(base.Task):
   kind = "bimanual"
   num_expert_steps = 5
   slab_body = "plate"          # the body that is tilted, grasped and lifted
+  # The pressing hand's contact needs them (see the module docstring; as push_box's box).
+  scene_defaults = {"solver_iterations": 8}
 
   @classmethod
   def default_config(cls):
@@ -65,7 +74,8 @@ class PickPlate(base.Task):
         "pregrasp_back": 0.12,      # left: waits this far behind the grasp along the approach ...
         "pregrasp_up": 0.04,        # ... and this much higher
         "retreat": (0.12, 0.12),    # right: lets go, moving this far back (-y) and up
-        "lift": 0.22,               # left: lifts the slab by this much
+        "lift": 0.18,               # left: lifts the slab by this much (0.22 left the pitched left
+                                    # hand's IK 3-4 cm short at some placements, 2026-12-17)
         "grasp_margin": 0.015,
     }
 
@@ -125,7 +135,7 @@ class PickPlate(base.Task):
     return data.xpos[self._body][2] >= T + self.config["lift_height"]
 
   def success(self, data, info):
-    return self.lifted(data)
+    return self.lifted(data) & jnp.any(info["held"] == self._slot)
 
   # ---------------------------------------------------------------------------------------------
   def grasp_pose(self, data):

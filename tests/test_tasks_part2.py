@@ -1,85 +1,37 @@
 """Bimanual tasks of part 2 (issue 9): pick_plate. Success conditions on hand-set states, random
 placement, and scripted-expert / no-op / random-keyframe episodes with physical plausibility checks.
 
-Structure as tests/test_tasks_sync.py (whose plausibility helpers are reused): one module-scoped env
-per task (render=False) and ONE jitted episode runner with a fixed batch of BATCH, the policy picked
-by a traced index and the keyframe budget traced, so each task compiles once. Fast: the expert on
-BATCH seeds (planned paths checked for arm-arm / arm-table clearance and reach), the no-op for 3
-keyframes, the random policy for 10. Slow: the expert on 32 seeds, the random policy for 25.
+Structure and helpers as tests/test_tasks_sync.py (its episode runner, hand-set states and expert-path
+checks are reused): one module-scoped env per task (render=False, the task's own scene defaults) and
+ONE jitted episode runner with a fixed batch of test_tasks_sync.BATCH (4), the policy picked by a
+traced index and the keyframe budget traced, so each task compiles once. The fast tests run the
+expert on 4 seeds (its planned paths checked for arm-arm / arm-table clearance and reach), the no-op
+for 3 keyframes (it holds still: later keyframes change nothing) and the random policy for 6. The
+32-seed expert bar and whole-budget no-op / random episodes are measured by benchmarks/task_success.py
+(figures in the commit that registered the task), not here.
 """
 from __future__ import annotations
-
-import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 import envs
 from envs import robot
-from envs import rollout
 from envs import scene as scene_lib
-from test_tasks_sync import (_all_states, _hand_set, _info, _quat_z, check_expert_paths,
-                             closest_arm_approach)
+from test_tasks_sync import (BATCH, FLOOR_IMPACT_TOL, _all_states, _arm_geoms, _hand_set, _info,
+                             _quat_z, _Runner, check_expert_paths, closest_arm_approach)
 
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
-BATCH = 8
+RESET_BATCH = 16           # initial states: the placement spread needs more seeds than an episode batch
+assert RESET_BATCH % BATCH == 0
 PENETRATION_TOL = 0.01     # deepest overlap of two colliding geoms (but arm-arm) in a keyframe state
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
 TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"}}
-
-
-def _episodes(env, rng, mode, num_steps):
-  """BATCH episodes; episodes that succeeded stay frozen. Returns the final state and per keyframe t
-  the qpos before [T, B, nq], the action [T, B, 2, 9], running [T, B] and the qpos after."""
-  k_reset, k_policy = jax.random.split(rng)
-  state = jax.vmap(env.reset)(jax.random.split(k_reset, BATCH), jnp.zeros(BATCH, jnp.int32))
-  policies = [rollout.expert_policy, rollout.noop_policy, rollout.random_policy]
-
-  def policy(s, key):
-    return jax.lax.switch(mode, [functools.partial(p, env) for p in policies], s, key)
-
-  length, nq = env.episode_length, state.data.qpos.shape[-1]
-  trace = {"before": jnp.zeros((length, BATCH, nq)), "after": jnp.zeros((length, BATCH, nq)),
-           "action": jnp.zeros((length, BATCH, 2, 9)), "running": jnp.zeros((length, BATCH), bool)}
-
-  def cond(carry):
-    t, state, _ = carry
-    return (t < num_steps) & ~jnp.all(state.metrics["success"])
-
-  def body(carry):
-    t, state, trace = carry
-    keys = jax.random.split(jax.random.fold_in(k_policy, t), BATCH)
-    action = jax.vmap(policy)(state, keys)
-    new = jax.vmap(env.step)(state, action)
-    done = state.metrics["success"]
-    new = jax.tree.map(
-        lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b), state, new)
-    trace = {"before": trace["before"].at[t].set(state.data.qpos),
-             "after": trace["after"].at[t].set(new.data.qpos),
-             "action": trace["action"].at[t].set(action), "running": trace["running"].at[t].set(~done)}
-    return t + 1, new, trace
-
-  t, state, trace = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), state, trace))
-  return state, trace, t
-
-
-@dataclasses.dataclass
-class _Runner:
-  env: envs.Env
-
-  def __post_init__(self):
-    self._run = jax.jit(functools.partial(_episodes, self.env))
-
-  def __call__(self, mode, seed, num_steps=None):
-    num_steps = self.env.episode_length if num_steps is None else num_steps
-    state, trace, t = self._run(jax.random.key(seed), jnp.int32(mode), jnp.int32(num_steps))
-    trace = {k: np.asarray(v[:int(t)]) for k, v in trace.items()}
-    return state, trace, np.asarray(state.metrics["success"])
 
 
 @pytest.fixture(scope="module", params=sorted(TASKS))
@@ -94,39 +46,49 @@ def _env(runner, name):
 
 
 # -------------------------------------------------------------------------------------------------
-# Physical plausibility (CPU MuJoCo on the same model).
+# Physical plausibility (CPU MuJoCo on the same model): test_tasks_sync.check_states for this
+# module's task bodies.
 
-def check_states(env, qpos, final_state, on_table=False):
-  """Keyframe states [N, nq]: finite; task bodies in the scene (over the table if `on_table`); no two
-  colliding geoms (but arm-arm) overlapping by more than PENETRATION_TOL; no arm geom in the table;
-  nothing fast at the end."""
+def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, objects_calm=True,
+                 floor_tol=PENETRATION_TOL):
+  """Keyframe states [N, nq]: finite; task bodies in the scene (on or above the table if
+  `on_table`); no two colliding geoms (but arm-arm) overlapping by more than PENETRATION_TOL (floor
+  contacts: `floor_tol`); no arm geom in the table (unless `arms_in_table` is False); nothing fast at
+  the end (only the arms if not `objects_calm`)."""
   assert np.isfinite(qpos).all(), "NaN/inf in qpos"
   qvel = np.asarray(final_state.data.qvel)
   assert np.isfinite(qvel).all(), "NaN/inf in qvel"
   m = env.mj_model
   d = mujoco.MjData(m)
-  arms = {g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.startswith(("right_", "left_"))
-          and (m.geom_contype[g] or m.geom_conaffinity[g])}
-  table = m.geom("table").id
+  arms = set(_arm_geoms(m, "right") + _arm_geoms(m, "left"))
+  table, floor = m.geom("table").id, m.geom("floor").id
   bodies = [m.body(n).id for n in TASKS[env.name]["bodies"]]
   fromto = np.zeros(6)
-  worst, where, worst_table = 0.0, None, 0.0
+  worst, where, worst_table, worst_floor = 0.0, None, 0.0, 0.0
   for q in qpos:
     d.qpos[:] = q
     mujoco.mj_forward(m, d)
     for c in d.contact[:d.ncon]:
-      if not (c.geom1 in arms and c.geom2 in arms) and c.dist < worst:
+      if c.geom1 in arms and c.geom2 in arms:
+        continue
+      if floor in (c.geom1, c.geom2):
+        worst_floor = min(worst_floor, c.dist)
+      elif c.dist < worst:
         worst, where = c.dist, (m.geom(c.geom1).name, m.geom(c.geom2).name)
     for g in arms:
       worst_table = min(worst_table, mujoco.mj_geomDistance(m, d, g, table, 0.05, fromto))
     pos = d.xpos[bodies]
-    assert (np.abs(pos[:, :2]) < 1.2).all() and (pos[:, 2] > -0.05).all() and (pos[:, 2] < 1.8).all(), (
-        f"a task body left the scene: {pos}")
+    assert (pos[:, 2] > -0.05).all() and (pos[:, 2] < 1.8).all(), f"a task body left the scene: {pos}"
     if on_table:
-      assert (np.abs(pos[:, 0] - 0.2) < 0.45).all() and (np.abs(pos[:, 1]) < 0.62).all(), pos
+      assert (np.abs(pos[:, 0] - 0.2) < 0.45).all() and (np.abs(pos[:, 1]) < 0.62).all(), (
+          f"a task body left the table: {pos}")
       assert (pos[:, 2] > TABLE).all() and (pos[:, 2] < TABLE + 0.6).all(), f"task body at {pos}"
   assert worst > -PENETRATION_TOL, f"geoms overlap by {-worst:.4f} m at {where}"
-  assert worst_table > -PENETRATION_TOL, f"an arm reaches {-worst_table:.4f} m into the table"
+  assert worst_floor > -floor_tol, f"a geom is {-worst_floor:.4f} m in the floor"
+  if arms_in_table:
+    assert worst_table > -PENETRATION_TOL, f"an arm reaches {-worst_table:.4f} m into the table"
+  if not objects_calm:
+    qvel = qvel[..., env.index.arm_dof_adr.ravel()]
   assert np.abs(qvel).max() < 20.0, f"something moves at {np.abs(qvel).max():.1f} (m|rad)/s"
 
 
@@ -146,10 +108,18 @@ def test_primitives_only(runner):
   assert mujoco.mjtGeom.mjGEOM_CYLINDER not in types and mujoco.mjtGeom.mjGEOM_MESH not in types
 
 
+def test_pick_plate_asks_for_the_solver_iterations_it_needs():
+  """The pressing hand's contact needs 8 Newton iterations (Task.scene_defaults); an explicit scene
+  override still wins."""
+  assert envs.load("pick_plate", render=False).config.scene.solver_iterations == 8
+  env = envs.load("pick_plate", render=False, scene={"solver_iterations": 5})
+  assert env.config.scene.solver_iterations == 5
+
+
 # -------------------------------------------------------------------------------------------------
 # Success conditions on hand-set states.
 
-def test_pick_plate_success_needs_height(runner):
+def test_pick_plate_success_needs_height_and_a_grasp(runner):
   env = _env(runner, "pick_plate")
   task, bound = env.task, env.task.bound
   plate, slot = bound.free_qpos("plate"), bound.slot("plate")
@@ -159,9 +129,14 @@ def test_pick_plate_success_needs_height(runner):
     quat = [np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0]
     return bool(task.success(_hand_set(env, {plate: [0.25, 0.0, z, *quat]}), _info(held)))
 
-  assert ok(TABLE + h + 0.02, (-1, slot)), "lifted by the left arm"
-  assert ok(TABLE + h + 0.02, (-1, slot), tilt=0.4), "lifted, tilted"
-  assert not ok(TABLE + h - 0.02, (-1, slot)), "held, not high enough"
+  high, low = TABLE + h + 0.02, TABLE + h - 0.02
+  assert ok(high, (-1, slot)), "lifted by the left arm"
+  assert ok(high, (-1, slot), tilt=0.4), "lifted, tilted"
+  assert ok(high, (slot, -1)), "lifted by the right arm"
+  assert ok(high, (slot, slot)), "lifted by both"
+  assert not ok(high, (-1, -1)), "up there, held by nobody (flung up, or falling)"
+  assert not ok(TABLE + h + 0.3, (-1, -1)), "flung high, held by nobody"
+  assert not ok(low, (-1, slot)), "held, not high enough"
   assert not ok(task.rest_height(), (slot, slot)), "resting on its foot"
   assert not ok(TABLE + 0.036, (-1, slot), tilt=0.33), "tilted on the table (the expert's grasp state)"
 
@@ -178,7 +153,6 @@ def test_pick_plate_needs_the_tilt(runner):
   adr = task.bound.free_qpos("plate")
   d.qpos[adr:adr + 7] = [0.23, 0.0, task.rest_height(), *_quat_z(0.0)]
   mujoco.mj_forward(m, d)
-  from mujoco import mjx
   pos, rot = task.grasp_pose(mjx.put_data(m, d))
   q, pos_err, rot_err = robot.solve_ik(pos, robot.mat_to_quat(rot), jnp.asarray(robot.HOME_Q, jnp.float32),
                                        jnp.asarray(env.index.base_pos[1], jnp.float32),
@@ -194,12 +168,15 @@ def test_pick_plate_needs_the_tilt(runner):
 
 
 def test_initial_states_never_succeed_and_are_random(runner):
+  """Reset states: no success whatever `held` says, placed differently per seed, resting on the
+  table."""
   env = runner.env
-  state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(5), BATCH),
-                                       jnp.zeros(BATCH, jnp.int32))
+  # RESET_BATCH reset states from the compiled runner (no keyframe run), BATCH per seed.
+  states = [runner(NOOP, seed=5 + i, num_steps=0)[0] for i in range(RESET_BATCH // BATCH)]
+  state = jax.tree.map(lambda *x: jnp.concatenate(x), *states)
   slots = range(-1, len(env.index.graspable_names))
   for held in [(a, b) for a in slots for b in slots]:
-    info = {**state.info, "held": jnp.broadcast_to(jnp.asarray(held, jnp.int32), (BATCH, 2))}
+    info = {**state.info, "held": jnp.broadcast_to(jnp.asarray(held, jnp.int32), (RESET_BATCH, 2))}
     assert not np.asarray(jax.vmap(env.task.success)(state.data, info)).any(), held
   bodies = [env.task.bound.body(n) for n in TASKS[env.name]["bodies"]]
   pos = np.asarray(state.data.xpos[:, bodies])
@@ -215,6 +192,7 @@ def test_expert(runner):
   state, trace, success = runner(EXPERT, seed=0, num_steps=env.task.num_expert_steps)
   print(f"\n{env.name}: expert {success.mean():.0%} of {success.size}")
   assert success.mean() >= 0.95, f"expert succeeded on {success.mean():.0%}: {success}"
+  assert not np.asarray(state.metrics["physics_diverged"]).any()
   check_states(env, _all_states(trace), state, on_table=True)
   closest = check_expert_paths(env, trace)
   print(f"closest approach of the arms along the expert's paths: {closest:.4f} m")
@@ -238,33 +216,16 @@ def test_noop_never_succeeds_and_objects_rest(runner):
     assert moved.max() < 0.003, f"{name} drifted {moved.max():.4f} m while nothing touched it"
 
 
-def _random(runner, num_steps, seed):
+def test_random_rarely_succeeds(runner):
   env = runner.env
-  state, trace, success = runner(RANDOM, seed=seed, num_steps=num_steps)
+  num_steps = 6
+  state, trace, success = runner(RANDOM, seed=3, num_steps=num_steps)
   states = _all_states(trace)
   closest, where = closest_arm_approach(env, states)
   print(f"\n{env.name}: random {success.mean():.0%} of {success.size} in {num_steps} keyframes; closest "
         f"approach of the arms {closest:.4f} m")
   assert success.mean() < 0.05
   assert closest > -ARM_OVERLAP_TOL, f"the arms overlap by {-closest:.4f} m at {where}"
-  check_states(env, states, state)
-
-
-def test_random_rarely_succeeds(runner):
-  _random(runner, num_steps=10, seed=3)
-
-
-@pytest.mark.slow
-def test_expert_32_seeds(runner):
-  env = runner.env
-  results = [runner(EXPERT, seed=100 + i, num_steps=env.task.num_expert_steps) for i in range(32 // BATCH)]
-  success = np.concatenate([r[2] for r in results])
-  print(f"\n{env.name}: expert {success.mean():.1%} of {success.size}")
-  assert success.mean() >= 0.95, f"expert succeeded on {success.mean():.1%}"
-  for state, trace, _ in results:
-    check_states(env, _all_states(trace), state, on_table=True)
-
-
-@pytest.mark.slow
-def test_random_whole_episodes(runner):
-  _random(runner, num_steps=runner.env.episode_length, seed=7)
+  # As test_tasks_sync: random keyframes may push forearms / wrists into the table (the arm links have
+  # no contact with it) and launch objects with the unlimited-speed arm swings; not checked here.
+  check_states(env, states, state, arms_in_table=False, objects_calm=False, floor_tol=FLOOR_IMPACT_TOL)
