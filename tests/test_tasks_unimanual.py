@@ -430,10 +430,6 @@ def _other_variation_done(env, state, other):
   return np.asarray(jax.vmap(task.success)(d, info))
 
 
-# Known shortfall (2026-12-13, CPU; see the issue notes and benchmarks/task_success.py): the sweep
-# expert is below the 95% bar (the other pan's expert swept all dirt in 3 of 4 episodes; 2026-12-17,
-# CPU, seed 0: its own episodes succeeded in 1 of 2).
-WEAK_EXPERT = {"sweep_to_dustpan": "the sweep expert is below the 95% bar"}
 # Known, not fixed (2026-12-16, CPU, seed 1, one episode per variation): in meat_off_grill's
 # other-instruction episodes a fingertip sinks 11.9 mm into the chicken (the tolerance is 10 mm).
 KNOWN_PENETRATION = {"meat_off_grill": "a fingertip sinks into the chicken beyond PENETRATION_TOL"}
@@ -444,9 +440,6 @@ def test_expert_succeeds(runner):
   state, trace, success = runner(EXPERT, seed=0)
   print(f"\n{env.name}: expert {success.mean():.0%} of {success.size}, keyframes {trace.shape[0] - 1}")
   check_plausible(env, trace, state)
-  if success.mean() < 0.95 and env.name in WEAK_EXPERT:
-    assert success.any(), f"{env.name}: the expert never succeeded"
-    pytest.xfail(f"{WEAK_EXPERT[env.name]}: it succeeded on {success.mean():.0%} of {success.size}")
   assert success.mean() >= 0.95, f"expert succeeded on {success.mean():.0%}: {success}"
   assert trace.shape[0] - 1 <= env.task.num_expert_steps
 
@@ -465,8 +458,6 @@ def test_expert_for_another_instruction_fails(runner):
       raise
     known_penetration = f"{KNOWN_PENETRATION[env.name]}: {e}"
   done = _other_variation_done(env, state, other)
-  if done.mean() < 0.95 and env.name in WEAK_EXPERT:
-    pytest.xfail(f"{WEAK_EXPERT[env.name]}: the other goal reached in {done.mean():.0%}")
   assert done.mean() >= 0.95, f"{env.name}: the other variation's goal was reached in {done.mean():.0%}"
   if known_penetration:
     pytest.xfail(known_penetration)

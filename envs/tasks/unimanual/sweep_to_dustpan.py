@@ -16,15 +16,18 @@ Variations (2): 0 tall, 1 short: the dustpan to sweep the dirt into.
 
 Success: every piece of dirt lies inside the named dustpan's floor (in its frame) on the table.
 
-Expert (5 keyframes, from the current poses like RLBench's waypoints):
+Expert (7 keyframes, from the current poses like RLBench's waypoints):
   0. above the top of the handle, gripper open, top-down, wrist yaw chosen so that the hand ends at the
      arm's natural yaw once the broom is turned to sweep;
   1. straight down (TCP `grasp_below_top` under the handle's top) and close: weld;
   2. carry the broom (lifted path) to behind the cluster on the line from the cluster through the
      dustpan, its head across that line and `sweep_clearance` above the table; the hand's target
      follows from the broom's pose in the hand measured now;
-  3. sweep straight half way to the dustpan's centre;
-  4. sweep on to `sweep_stop` before the dustpan's centre.
+  3-6. sweep straight towards the dustpan's centre in `_SWEEPS` (4) keyframes, each an equal share of the
+     way left, up to `sweep_stop` before the centre. Every keyframe's move takes the same time, so the
+     short moves keep the head slow: sweeping in two keyframes (0.12 m each) kicked dirt over the other
+     pieces, past the head's ends and over the pan's low side walls (that expert: 81% / 88% on 16
+     seeds per variation, 2026-12-17, CPU).
 """
 from __future__ import annotations
 
@@ -49,6 +52,7 @@ _PAN_HALF = (0.06, 0.11)      # floor
 _WALL = 0.005                 # half thickness
 _SIDE_HEIGHT = 0.015
 _BACK_HEIGHT = {"tall": 0.08, "short": 0.04}
+_SWEEPS = 4                   # the expert's sweep keyframes
 # Dirt cluster: a dice-5 pattern (layout frame, before jitter).
 _DICE = ((0.0, 0.0), (0.02, 0.025), (0.02, -0.025), (-0.02, 0.025), (-0.02, -0.025))
 
@@ -57,7 +61,7 @@ _DICE = ((0.0, 0.0), (0.02, 0.025), (0.02, -0.025), (-0.02, 0.025), (-0.02, -0.0
 class SweepToDustpan(base.Task):
   name = "sweep_to_dustpan"
   kind = "unimanual"
-  num_expert_steps = 5
+  num_expert_steps = 3 + _SWEEPS
 
   @classmethod
   def default_config(cls):
@@ -224,17 +228,22 @@ class SweepToDustpan(base.Task):
     rot = _arm_frame.rotz(delta)
     carry_pos = start + rot @ (tcp - broom)
     carry_quat = robot.mat_to_quat(rot @ tcp_rot)
-    # Sweeping: translate the hand (orientation kept) so the head moves along the line.
-    # The head stops short of the centre: dirt in a row in front of it must not be squeezed against
-    # the back wall.
-    end = jnp.concatenate([pan - c["sweep_stop"] * u, jnp.array([head_z])])
-    head_goal = jnp.where(k == 3, broom + 0.5 * (end - broom), end)
+    # Sweeping: translate the hand (orientation kept) so the head moves along the line, in
+    # `_SWEEPS` equal shares of the remaining way (a keyframe's move takes a fixed time, so shorter
+    # moves are slower: a fast head kicks dirt over the others, off its ends and out of the pan).
+    # Once sweeping, the line runs from the head to the pan's centre (the dirt's centroid nears the
+    # pan's centre and stops giving a direction). The head stops short of the centre: dirt in a row
+    # in front of it must not be squeezed against the back wall.
+    to_pan = pan - broom[:2]
+    u_head = to_pan / jnp.maximum(jnp.linalg.norm(to_pan), 1e-6)
+    end = jnp.concatenate([pan - c["sweep_stop"] * u_head, jnp.array([head_z])])
+    left = jnp.maximum(2 + _SWEEPS - k, 0) + 1          # sweep keyframes left, this one included
+    head_goal = broom + (end - broom) / left
     sweep_pos = tcp + (head_goal - broom).at[2].set(head_z - broom[2])
     tcp_quat = robot.mat_to_quat(tcp_rot)
-    kk = jnp.clip(k, 0, 4)
-    pos = jnp.stack([grasp + jnp.array([0.0, 0.0, c["approach"]]), grasp, carry_pos, sweep_pos,
-                     sweep_pos])[kk]
-    quat = jnp.stack([down, down, carry_quat, tcp_quat, tcp_quat])[kk]
+    kk = jnp.clip(k, 0, 3)
+    pos = jnp.stack([grasp + jnp.array([0.0, 0.0, c["approach"]]), grasp, carry_pos, sweep_pos])[kk]
+    quat = jnp.stack([down, down, carry_quat, tcp_quat])[kk]
     grip = jnp.where(k == 0, 1.0, 0.0)
     ignore = jnp.where((k == 0) | (k == 2), 0.0, 1.0)
     return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
