@@ -1,4 +1,5 @@
-"""Bimanual tasks of part 2 (issue 9): pick_plate. Success conditions on hand-set states, random
+"""Bimanual tasks of part 2 (issue 9): pick_plate, pick_laptop (pick_plate's expert on a hinged
+laptop). Success conditions on hand-set states, random
 placement, and scripted-expert / no-op / random-keyframe episodes with physical plausibility checks.
 
 Structure and helpers as tests/test_tasks_sync.py (its episode runner, hand-set states and expert-path
@@ -31,7 +32,9 @@ RESET_BATCH = 16           # initial states: the placement spread needs more see
 assert RESET_BATCH % BATCH == 0
 PENETRATION_TOL = 0.01     # deepest overlap of two colliding geoms (but arm-arm) in a keyframe state
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
-TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"}}
+TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"},
+         "pick_laptop": {"bodies": ("laptop",), "instruction": "pick up the notebook"}}
+LID_SHUT_TOL = 0.03        # pick_laptop: the lid's hinge angle (rad) in the expert's keyframe states
 
 
 @pytest.fixture(scope="module", params=sorted(TASKS))
@@ -141,16 +144,65 @@ def test_pick_plate_success_needs_height_and_a_grasp(runner):
   assert not ok(TABLE + 0.036, (-1, slot), tilt=0.33), "tilted on the table (the expert's grasp state)"
 
 
-def test_pick_plate_needs_the_tilt(runner):
-  """The left arm's pinch on the plate as it rests (untilted) would put its open lower finger below
-  the table top: the other arm's tilt is what makes the grasp possible."""
-  env = _env(runner, "pick_plate")
+def test_pick_laptop_success_needs_height_and_a_grasp(runner):
+  """As pick_plate's: the laptop's base lifted `lift_height` (REFERENCE: table + 0.25) and held; an
+  open lid does not matter."""
+  env = _env(runner, "pick_laptop")
+  task, bound = env.task, env.task.bound
+  laptop, slot = bound.free_qpos("laptop"), bound.slot("laptop")
+  hinge = bound.joint_qpos("laptop_hinge")
+  h = task.config["lift_height"]
+  assert h == pytest.approx(0.25)
+
+  def ok(z, held=(-1, -1), tilt=0.0, lid=0.0):
+    quat = [np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0]
+    state = _hand_set(env, {laptop: [0.25, 0.0, z, *quat], hinge: lid})
+    return bool(task.success(state, _info(held)))
+
+  high, low = TABLE + h + 0.02, TABLE + h - 0.02
+  assert ok(high, (-1, slot)), "lifted by the left arm"
+  assert ok(high, (-1, slot), tilt=0.35), "lifted, tilted"
+  assert ok(high, (slot, -1)), "lifted by the right arm"
+  assert ok(high, (-1, slot), lid=1.0), "lifted, lid open"
+  assert not ok(high, (-1, -1)), "up there, held by nobody (flung up, or falling)"
+  assert not ok(TABLE + h + 0.3, (-1, -1)), "flung high, held by nobody"
+  assert not ok(low, (-1, slot)), "held, not high enough"
+  assert not ok(TABLE + 0.2, (-1, slot)), "held at pick_plate's height"
+  assert not ok(task.rest_height(), (slot, slot)), "resting on its riser"
+  assert not ok(TABLE + 0.031, (-1, slot), tilt=0.3), "tilted on the table (the expert's grasp state)"
+
+
+def test_pick_laptop_lid_rests_closed_on_the_base():
+  """The closed lid lies on the base (no gap, no overlap), its hinge at the closed end of its range,
+  and the laptop rests on its riser on the table."""
+  env = envs.load("pick_laptop", render=False)
+  m = env.mj_model
+  d = mujoco.MjData(m)
+  d.qpos[env.index.arm_qpos_adr.ravel()] = np.tile(robot.HOME_Q, 2)
+  mujoco.mj_forward(m, d)
+  jnt = m.joint("laptop_hinge")
+  assert jnt.limited and jnt.range[0] == 0.0 and jnt.range[1] > 1.0
+  assert d.qpos[jnt.qposadr[0]] == 0.0
+  base, lid, foot = (d.geom(n) for n in ("laptop_base", "laptop_lid", "laptop_foot"))
+  half = lambda g: m.geom(g.id).size
+  np.testing.assert_allclose(lid.xpos[2] - half(lid)[2], base.xpos[2] + half(base)[2], atol=1e-6)
+  np.testing.assert_allclose(lid.xpos[:2], base.xpos[:2], atol=1e-6)
+  np.testing.assert_allclose(foot.xpos[2] - half(foot)[2], TABLE, atol=1e-6)
+  hx, hy, hz = env.task.slab_half_size()
+  np.testing.assert_allclose(lid.xpos[2] + half(lid)[2] - (base.xpos[2] - half(base)[2]), 2 * hz, atol=1e-6)
+  np.testing.assert_allclose(d.body("laptop").xpos[2], env.task.rest_height(), atol=1e-6)
+
+
+def test_needs_the_tilt(runner):
+  """The left arm's pinch on the slab (plate, laptop) as it rests (untilted) would put its open lower
+  finger below the table top: the other arm's tilt is what makes the grasp possible."""
+  env = runner.env
   task = env.task
   m = env.mj_model
   d = mujoco.MjData(m)
   d.qpos[env.index.arm_qpos_adr.ravel()] = np.tile(robot.HOME_Q, 2)
   d.qpos[env.index.finger_qpos_adr.ravel()] = robot.FINGER_MAX      # open, as the expert comes in
-  adr = task.bound.free_qpos("plate")
+  adr = task.bound.free_qpos(task.slab_body)
   d.qpos[adr:adr + 7] = [0.23, 0.0, task.rest_height(), *_quat_z(0.0)]
   mujoco.mj_forward(m, d)
   pos, rot = task.grasp_pose(mjx.put_data(m, d))
@@ -200,6 +252,9 @@ def test_expert(runner):
   slot = env.task.bound.slot(env.task.slab_body)
   np.testing.assert_array_equal(held[:, 0], -1)       # the right arm only tilted it
   np.testing.assert_array_equal(held[:, 1], slot)     # the left arm holds it
+  if env.name == "pick_laptop":                       # the lid stays shut all along
+    lid = np.abs(_all_states(trace)[:, env.task.bound.joint_qpos("laptop_hinge")])
+    assert lid.max() < LID_SHUT_TOL, f"the lid opened by {lid.max():.3f} rad"
 
 
 def test_noop_never_succeeds_and_objects_rest(runner):

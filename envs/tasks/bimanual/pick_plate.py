@@ -33,8 +33,8 @@ Expert keyframes (computed from the current state; the press point is fixed at r
   3. right: straight back (-y) and up, off the plate; the left holds;
   4. left: straight up by `lift`.
 
-The class is written for any "tilt the slab, pinch its raised edge" task: a subclass (e.g. a
-pick_laptop, not written yet) would change the assets and the slab's dimensions and keep the expert.
+The class is written for any "tilt the slab, pinch its raised edge" task: a subclass changes the
+assets and the slab's dimensions and keeps the expert (pick_laptop.py is one).
 """
 from __future__ import annotations
 
