@@ -23,14 +23,14 @@ from mujoco import mjx
 import envs
 from envs import robot
 from envs import scene as scene_lib
-from test_tasks_sync import (BATCH, FLOOR_IMPACT_TOL, _all_states, _arm_geoms, _hand_set, _info,
+from test_tasks_sync import check_states as sync_check_states
+from test_tasks_sync import (BATCH, FLOOR_IMPACT_TOL, _all_states, _hand_set, _info,
                              _quat_z, _Runner, check_expert_paths, closest_arm_approach)
 
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
 RESET_BATCH = 16           # initial states: the placement spread needs more seeds than an episode batch
 assert RESET_BATCH % BATCH == 0
-PENETRATION_TOL = 0.01     # deepest overlap of two colliding geoms (but arm-arm) in a keyframe state
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
 TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"},
          "pick_laptop": {"bodies": ("laptop",), "instruction": "pick up the notebook"}}
@@ -52,47 +52,8 @@ def _env(runner, name):
 # Physical plausibility (CPU MuJoCo on the same model): test_tasks_sync.check_states for this
 # module's task bodies.
 
-def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, objects_calm=True,
-                 floor_tol=PENETRATION_TOL):
-  """Keyframe states [N, nq]: finite; task bodies in the scene (on or above the table if
-  `on_table`); no two colliding geoms (but arm-arm) overlapping by more than PENETRATION_TOL (floor
-  contacts: `floor_tol`); no arm geom in the table (unless `arms_in_table` is False); nothing fast at
-  the end (only the arms if not `objects_calm`)."""
-  assert np.isfinite(qpos).all(), "NaN/inf in qpos"
-  qvel = np.asarray(final_state.data.qvel)
-  assert np.isfinite(qvel).all(), "NaN/inf in qvel"
-  m = env.mj_model
-  d = mujoco.MjData(m)
-  arms = set(_arm_geoms(m, "right") + _arm_geoms(m, "left"))
-  table, floor = m.geom("table").id, m.geom("floor").id
-  bodies = [m.body(n).id for n in TASKS[env.name]["bodies"]]
-  fromto = np.zeros(6)
-  worst, where, worst_table, worst_floor = 0.0, None, 0.0, 0.0
-  for q in qpos:
-    d.qpos[:] = q
-    mujoco.mj_forward(m, d)
-    for c in d.contact[:d.ncon]:
-      if c.geom1 in arms and c.geom2 in arms:
-        continue
-      if floor in (c.geom1, c.geom2):
-        worst_floor = min(worst_floor, c.dist)
-      elif c.dist < worst:
-        worst, where = c.dist, (m.geom(c.geom1).name, m.geom(c.geom2).name)
-    for g in arms:
-      worst_table = min(worst_table, mujoco.mj_geomDistance(m, d, g, table, 0.05, fromto))
-    pos = d.xpos[bodies]
-    assert (pos[:, 2] > -0.05).all() and (pos[:, 2] < 1.8).all(), f"a task body left the scene: {pos}"
-    if on_table:
-      assert (np.abs(pos[:, 0] - 0.2) < 0.45).all() and (np.abs(pos[:, 1]) < 0.62).all(), (
-          f"a task body left the table: {pos}")
-      assert (pos[:, 2] > TABLE).all() and (pos[:, 2] < TABLE + 0.6).all(), f"task body at {pos}"
-  assert worst > -PENETRATION_TOL, f"geoms overlap by {-worst:.4f} m at {where}"
-  assert worst_floor > -floor_tol, f"a geom is {-worst_floor:.4f} m in the floor"
-  if arms_in_table:
-    assert worst_table > -PENETRATION_TOL, f"an arm reaches {-worst_table:.4f} m into the table"
-  if not objects_calm:
-    qvel = qvel[..., env.index.arm_dof_adr.ravel()]
-  assert np.abs(qvel).max() < 20.0, f"something moves at {np.abs(qvel).max():.1f} (m|rad)/s"
+def check_states(env, qpos, final_state, **kwargs):
+  return sync_check_states(env, qpos, final_state, bodies=TASKS[env.name]["bodies"], **kwargs)
 
 
 # -------------------------------------------------------------------------------------------------

@@ -135,11 +135,11 @@ def _arm_pairs(m):
 
 
 def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, objects_calm=True,
-                 floor_tol=PENETRATION_TOL):
+                 floor_tol=PENETRATION_TOL, bodies=None):
   """Keyframe states [N, nq]: finite, task bodies above the floor (on or above the table if `on_table`),
   no two colliding geoms (but arm-arm) overlapping by more than PENETRATION_TOL (contacts with the
   floor: `floor_tol`), no arm geom in the table (unless `arms_in_table` is False), nothing fast at the
-  end (only the arms if not `objects_calm`)."""
+  end (only the arms if not `objects_calm`). `bodies`: the task bodies' names (default TASK_BODIES)."""
   assert np.isfinite(qpos).all(), "NaN/inf in qpos"
   qvel = np.asarray(final_state.data.qvel)
   assert np.isfinite(qvel).all(), "NaN/inf in qvel"
@@ -147,7 +147,7 @@ def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, obj
   d = mujoco.MjData(m)
   arms = set(_arm_geoms(m, "right") + _arm_geoms(m, "left"))
   table = m.geom("table").id
-  bodies = [m.body(n).id for n in TASK_BODIES[env.name]]
+  bodies = [m.body(n).id for n in (TASK_BODIES[env.name] if bodies is None else bodies)]
   fromto = np.zeros(6)
   floor = m.geom("floor").id
   worst, where, worst_table, worst_floor = 0.0, None, 0.0, 0.0
