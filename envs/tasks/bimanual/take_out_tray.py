@@ -1,0 +1,223 @@
+"""`take_out_tray` (RLBench2 bimanual_take_tray_out_of_oven): "take tray out of oven". A long-horizon task.
+
+Scene: an oven on the table between the arms (a fixture on placement joints, see _arm_frame), its
+opening facing +x (towards the front camera). The oven is a box of furniture slabs (floor, top, back
+wall, two side walls) around an inner volume `inner_half_size`; its door is hinged at the opening's
+bottom edge (axis across the opening, damped, limited to [0, `door_range`], no spring) and starts
+OPEN: it lies flat in front of the oven at its limit, its top face level with the oven's floor (a
+lowered oven door). The expert does not open the door: it starts open (a simplification of RLBench2's
+task, where the door is opened first).
+
+The tray (one free, graspable body) stands on the oven's floor: a flat base and two handle bars at
+its front corners (at +-y, bars along x) that stick out of the opening over the open door, outside
+the oven, so that both grippers reach them from above with no part of the hands inside the oven.
+
+Placement: the oven's front centre jitters in x, y (`front_x`, `front_y`) and its yaw by +-
+`yaw_jitter`; the tray jitters inside the oven (`tray_back`, `tray_y`, `tray_yaw`, oven frame).
+
+Success (REFERENCE: "tray outside the oven volume, both grippers empty"): in the oven frame, the tray's
+centre is at least `out_margin` in front of the opening (the default, the base's half length, puts its
+whole base out of the inner volume); it rests low (its centre less than `rest_tolerance` above its
+resting height on the oven floor / open door, and above the table top: not carried, not on the
+floor); and neither gripper holds anything (info["held"] == -1 for both arms).
+
+Expert keyframes (from the current state):
+  0. both arms, straight joint paths from home (as lift_tray), `pregrasp_height` above their handles,
+     open, fingers across the handle (TCP x along the oven's x axis);
+  1. straight down: TCP `grip_depth` below the handle's top;
+  2. close both grippers (both welds attach to the tray);
+  3. lift the tray by `lift` and pull it half way out along the oven's +x axis;
+  4. pull on until the tray's centre is `pull_to` in front of the opening (oven frame);
+  5. lower it to `release_gap` above its resting height (over the open door);
+  6. open both grippers (the welds release; the tray drops onto the door);
+  7. both arms straight up by `retreat`.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs import controller as controller_lib
+from envs import scene as scene_lib
+from envs.tasks import base
+from envs.tasks.unimanual import _arm_frame
+
+T = scene_lib.TABLE_HEIGHT
+OVEN_RGBA = 'rgba="0.25 0.25 0.28 1"'
+DOOR_RGBA = 'rgba="0.35 0.35 0.4 1"'
+TRAY_RGBA = 'rgba="0.75 0.75 0.78 1"'
+HANDLE_RGBA = 'rgba="0.2 0.2 0.22 1"'
+
+
+@base.register
+class TakeOutTray(base.Task):
+  name = "take_out_tray"
+  kind = "bimanual"
+  num_expert_steps = 8
+
+  @classmethod
+  def default_config(cls):
+    return {
+        # oven (oven frame: origin on the table top under the opening's centre, x out of the opening)
+        "inner_half_size": (0.10, 0.16, 0.07),   # inner volume (depth, width, height) half extents
+        "wall": 0.015,                           # slab thickness (floor, top, walls, door)
+        "door_range": 1.6,                       # hinge range: 0 = open (flat), + closes
+        "door_damping": 1.0,
+        "front_x": (0.25, 0.29), "front_y": (-0.03, 0.03), "yaw_jitter": 0.1,
+        # tray (tray frame: origin at the base's centre)
+        "base_half_size": (0.08, 0.14, 0.006),
+        "handle_half_size": (0.04, 0.01, 0.018),
+        "handle_y": 0.125,                       # handle bars at +-handle_y
+        "handle_x": 0.11,                        # handle centres, tray frame x (bars stick out +x)
+        "handle_lift": 0.003,                    # handle bottoms this far above the base's bottom
+        "front_gap": 0.005,                      # tray base's front edge this far inside the opening
+        "tray_back": (0.0, 0.015), "tray_y": (-0.01, 0.01), "tray_yaw": (-0.04, 0.04),
+        # success
+        "out_margin": 0.08,                      # tray centre this far in front of the opening
+        "rest_tolerance": 0.03,
+        # expert
+        "grasp_shift": 0.02,                     # grasp this far out along the handle from its centre
+        "grip_depth": 0.02,
+        "pregrasp_height": 0.1,
+        "lift": 0.02,
+        "pull_to": 0.115,
+        "release_gap": 0.005,
+        "retreat": 0.1,
+    }
+
+  def instructions(self):
+    return ("take tray out of oven",)
+
+  # ----- geometry
+  def floor_top(self) -> float:
+    """Height of the oven's floor (and of the open door's top face) above the table top."""
+    return self.config["wall"]
+
+  def rest_height(self) -> float:
+    """World z of the tray's origin resting on the oven floor."""
+    return T + self.floor_top() + self.config["base_half_size"][2]
+
+  def _handle_local(self):
+    """Handle centres in the tray frame, right (-y) then left (+y)."""
+    c = self.config
+    bz = c["base_half_size"][2]
+    hz = c["handle_half_size"][2]
+    z = -bz + c["handle_lift"] + hz
+    return jnp.array([[c["handle_x"], -c["handle_y"], z], [c["handle_x"], c["handle_y"], z]])
+
+  def assets(self):
+    c = self.config
+    ix, iy, iz = c["inner_half_size"]
+    t = c["wall"]
+    bx, by, bz = c["base_half_size"]
+    hx, hy, hz = c["handle_half_size"]
+    if not (by + 0.01 < iy and c["handle_y"] + hy <= by and hx < c["handle_x"] < bx + hx
+            and 2 * bx + c["front_gap"] + c["tray_back"][1] < 2 * ix):
+      raise ValueError("take_out_tray: the tray does not fit the oven / its handles")
+    ox = -ix                                   # inner volume's centre x (oven frame)
+    oz = t + iz
+    full_y = iy + t
+    slabs = [
+        ("floor", (ox - t / 2, 0.0, t / 2), (ix + t / 2, full_y, t / 2)),
+        ("top", (ox - t / 2, 0.0, 2 * iz + 1.5 * t), (ix + t / 2, full_y, t / 2)),
+        ("back", (-2 * ix - t / 2, 0.0, oz), (t / 2, full_y, iz)),
+        ("side_r", (ox, -iy - t / 2, oz), (ix, t / 2, iz)),
+        ("side_l", (ox, iy + t / 2, oz), (ix, t / 2, iz)),
+    ]
+    slab_xml = "\n".join(
+        f'<geom name="oven_{n}" class="furniture" type="box" pos="{p[0]:g} {p[1]:g} {p[2]:g}" '
+        f'size="{s[0]:g} {s[1]:g} {s[2]:g}" mass="5" {OVEN_RGBA}/>' for n, p, s in slabs)
+    door_len = 2 * iz + 2 * t                  # closed, it would cover the opening
+    handles = "\n".join(
+        f'<geom name="tray_handle_{n}" class="object" type="box" size="{hx:g} {hy:g} {hz:g}" '
+        f'pos="{c["handle_x"]:g} {s * c["handle_y"]:g} {-bz + c["handle_lift"] + hz:g}" {HANDLE_RGBA}/>'
+        for n, s in (("r", -1), ("l", 1)))
+    tray_x = -c["front_gap"] - bx
+    body = f"""
+    <body name="oven" pos="0 0 {T}">
+      {_arm_frame.placement_joints("oven")}
+      {slab_xml}
+      <body name="oven_door" pos="0 0 {t / 2:g}">
+        <joint name="oven_door_hinge" type="hinge" axis="0 -1 0" range="0 {c['door_range']:g}"
+               damping="{c['door_damping']:g}" armature="0.01"/>
+        <geom name="oven_door_geom" class="furniture" type="box" pos="{door_len / 2:g} 0 0"
+              size="{door_len / 2:g} {full_y:g} {t / 2:g}" mass="0.5" {DOOR_RGBA}/>
+        <geom name="oven_door_bar" class="visual" type="capsule" size="0.008"
+              fromto="{door_len - 0.02:g} {-iy + 0.03:g} {-t / 2 - 0.012:g} {door_len - 0.02:g} {iy - 0.03:g} {-t / 2 - 0.012:g}"
+              {HANDLE_RGBA}/>
+      </body>
+    </body>
+    <body name="tray" pos="{0.27 + tray_x:g} 0 {self.rest_height():g}">
+      <freejoint/>
+      <geom name="tray_base" class="object" type="box" size="{bx:g} {by:g} {bz:g}" {TRAY_RGBA}/>
+      {handles}
+    </body>"""
+    return scene_lib.TaskAssets(worldbody=body, graspable=("tray",))
+
+  def bind(self, bound):
+    super().bind(bound)
+    self._oven = bound.body("oven")
+    self._tray = bound.body("tray")
+    self._tray_qpos = bound.free_qpos("tray")
+    self._placement = _arm_frame.placement_qpos(bound, "oven")
+    self._door_adr = bound.joint_qpos("oven_door_hinge")
+    self._slot = bound.slot("tray")
+
+  # ---------------------------------------------------------------------------------------------
+  def initialize(self, rng, qpos, variation):
+    c = self.config
+    k = jax.random.split(rng, 6)
+    front = jnp.array([base.uniform(k[0], *c["front_x"]), base.uniform(k[1], *c["front_y"])])
+    yaw = base.uniform(k[2], -c["yaw_jitter"], c["yaw_jitter"])
+    qpos = _arm_frame.set_placement(qpos, self._placement, front, yaw)
+    # The tray in the oven frame, then in the world.
+    local = jnp.array([-c["front_gap"] - c["base_half_size"][0] - base.uniform(k[3], *c["tray_back"]),
+                       base.uniform(k[4], *c["tray_y"])])
+    tray_yaw = yaw + base.uniform(k[5], *c["tray_yaw"])
+    cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+    xy = front + jnp.array([cy * local[0] - sy * local[1], sy * local[0] + cy * local[1]])
+    pose = jnp.concatenate([xy, jnp.array([self.rest_height()]), base.yaw_quat(tray_yaw)])
+    qpos = qpos.at[self._tray_qpos:self._tray_qpos + 7].set(pose)
+    return qpos, {}
+
+  def tray_in_oven_frame(self, data) -> jax.Array:
+    """The tray's centre in the oven frame [3] (origin on the table under the opening's centre)."""
+    return data.xmat[self._oven].T @ (data.xpos[self._tray] - data.xpos[self._oven])
+
+  def success(self, data, info):
+    c = self.config
+    local = self.tray_in_oven_frame(data)
+    out = local[0] >= c["out_margin"]
+    z = data.xpos[self._tray][2]
+    low = (z > T) & (z < self.rest_height() + c["rest_tolerance"])
+    empty = jnp.all(info["held"] == -1)
+    return out & low & empty
+
+  # ---------------------------------------------------------------------------------------------
+  def expert_action(self, data, info, k):
+    c = self.config
+    hz = c["handle_half_size"][2]
+    tray, rot = data.xpos[self._tray], data.xmat[self._tray]
+    shift = jnp.array([c["grasp_shift"], 0.0, hz - c["grip_depth"]])
+    grasp = tray[None] + (self._handle_local() + shift) @ rot.T                # [2, 3] world
+    oven_rot = data.xmat[self._oven]
+    out_dir = oven_rot[:, 0]                                                    # oven's +x
+    yaw = jnp.arctan2(out_dir[1], out_dir[0])
+    # Fingers across the handle bars (along the oven's y): TCP x along the oven's x, the half turn
+    # that keeps each wrist near its home yaw (as lift_tray).
+    quat = jnp.stack([base.top_down_quat(yaw), base.top_down_quat(yaw + jnp.pi)])
+    tcp = data.site_xpos[jnp.asarray(self.bound.index.tcp_site)]
+    # Carrying: move both TCPs by the tray's remaining displacement to its keyframe goal.
+    local = self.tray_in_oven_frame(data)
+    goal_x = jnp.where(k == 3, 0.5 * (local[0] + c["pull_to"]), c["pull_to"])
+    goal_z = jnp.where(k <= 4, self.rest_height() + c["lift"], self.rest_height() + c["release_gap"])
+    goal = data.xpos[self._oven] + oven_rot @ jnp.array([goal_x, 0.0, 0.0])
+    goal = goal.at[2].set(goal_z)
+    carry = tcp + (goal - tray)[None]
+    target = jnp.select(
+        [k == 0, k <= 2, k <= 5, k == 6],
+        [grasp.at[:, 2].add(c["pregrasp_height"]), grasp, carry, tcp],
+        tcp.at[:, 2].add(c["retreat"]))
+    grip = jnp.full(2, jnp.where((k <= 1) | (k >= 6), 1.0, 0.0))
+    ignore = jnp.ones(2)
+    return controller_lib.make_action(target, quat, grip, ignore)
