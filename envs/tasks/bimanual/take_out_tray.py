@@ -19,7 +19,10 @@ Success (REFERENCE: "tray outside the oven volume, both grippers empty"): in the
 centre is at least `out_margin` in front of the opening (the default, the base's half length, puts its
 whole base out of the inner volume); it rests low (its centre less than `rest_tolerance` above its
 resting height on the oven floor / open door, and above the table top: not carried, not on the
-floor); and neither gripper holds anything (info["held"] == -1 for both arms).
+floor); and neither gripper holds anything (info["held"] == -1 for both arms). Beyond REFERENCE, the
+tray must have been carried: both grippers held it at once after some keyframe (task state
+`carried`, latched by `update`), so a tray knocked out of the oven by a swinging arm does not count
+(random keyframes did that in 1 of 8 test episodes, 2026-12-17).
 
 Expert keyframes (from the current state):
   0. both arms, straight joint paths from home (as lift_tray), `pregrasp_height` above their handles,
@@ -38,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from envs import controller as controller_lib
+from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
 from envs.tasks.unimanual import _arm_frame
@@ -47,6 +51,11 @@ OVEN_RGBA = 'rgba="0.25 0.25 0.28 1"'
 DOOR_RGBA = 'rgba="0.35 0.35 0.4 1"'
 TRAY_RGBA = 'rgba="0.75 0.75 0.78 1"'
 HANDLE_RGBA = 'rgba="0.2 0.2 0.22 1"'
+# The oven's slabs and door collide like furniture (with objects and grippers, not with the table)
+# and also with the arms' links: a link swung through the oven would otherwise shove the tray into
+# its walls (random keyframes wedged it 2-3 cm deep into the thin slabs, 2026-12-17).
+OVEN_COLLISION = (f'contype="{robot.TABLE}" conaffinity="'
+                  f'{robot.OBJECT | robot.GRIPPER_R | robot.GRIPPER_L | robot.BODY_R | robot.BODY_L}"')
 
 
 @base.register
@@ -54,21 +63,26 @@ class TakeOutTray(base.Task):
   name = "take_out_tray"
   kind = "bimanual"
   num_expert_steps = 8
+  scene_defaults = {"solver_iterations": 8}
 
   @classmethod
   def default_config(cls):
     return {
         # oven (oven frame: origin on the table top under the opening's centre, x out of the opening)
         "inner_half_size": (0.10, 0.16, 0.07),   # inner volume (depth, width, height) half extents
-        "wall": 0.015,                           # slab thickness (floor, top, walls, door)
+        "wall": 0.015,                           # thickness of the door and of the floor above the table
+        "side_wall": 0.03,                       # thickness of the top, back and side walls
+        "floor_sink": 0.03,                      # the floor slab reaches this far into the table (so
+                                                 # what is pressed into it is pushed back up)
+        "placement_damping": 20000.0,            # the oven's placement joints (arms' links shove it)
         "door_range": 1.6,                       # hinge range: 0 = open (flat), + closes
         "door_damping": 1.0,
         "front_x": (0.25, 0.29), "front_y": (-0.03, 0.03), "yaw_jitter": 0.1,
         # tray (tray frame: origin at the base's centre)
         "base_half_size": (0.08, 0.14, 0.006),
-        "handle_half_size": (0.04, 0.01, 0.018),
+        "handle_half_size": (0.05, 0.01, 0.018),
         "handle_y": 0.125,                       # handle bars at +-handle_y
-        "handle_x": 0.11,                        # handle centres, tray frame x (bars stick out +x)
+        "handle_x": 0.12,                        # handle centres, tray frame x (bars stick out +x)
         "handle_lift": 0.003,                    # handle bottoms this far above the base's bottom
         "front_gap": 0.005,                      # tray base's front edge this far inside the opening
         "tray_back": (0.0, 0.015), "tray_y": (-0.01, 0.01), "tray_yaw": (-0.04, 0.04),
@@ -76,11 +90,12 @@ class TakeOutTray(base.Task):
         "out_margin": 0.08,                      # tray centre this far in front of the opening
         "rest_tolerance": 0.03,
         # expert
-        "grasp_shift": 0.02,                     # grasp this far out along the handle from its centre
+        "grasp_shift": 0.03,                     # grasp this far out along the handle from its centre
+                                                 # (nearer the oven the left wrist touched its top)
         "grip_depth": 0.02,
         "pregrasp_height": 0.1,
         "lift": 0.02,
-        "pull_to": 0.115,
+        "pull_to": 0.105,
         "release_gap": 0.005,
         "retreat": 0.1,
     }
@@ -114,20 +129,22 @@ class TakeOutTray(base.Task):
     if not (by + 0.01 < iy and c["handle_y"] + hy <= by and hx < c["handle_x"] < bx + hx
             and 2 * bx + c["front_gap"] + c["tray_back"][1] < 2 * ix):
       raise ValueError("take_out_tray: the tray does not fit the oven / its handles")
+    w, sink = c["side_wall"], c["floor_sink"]
     ox = -ix                                   # inner volume's centre x (oven frame)
     oz = t + iz
-    full_y = iy + t
+    full_x, full_y = ix + w / 2, iy + w        # half extents of the floor / top slabs
     slabs = [
-        ("floor", (ox - t / 2, 0.0, t / 2), (ix + t / 2, full_y, t / 2)),
-        ("top", (ox - t / 2, 0.0, 2 * iz + 1.5 * t), (ix + t / 2, full_y, t / 2)),
-        ("back", (-2 * ix - t / 2, 0.0, oz), (t / 2, full_y, iz)),
-        ("side_r", (ox, -iy - t / 2, oz), (ix, t / 2, iz)),
-        ("side_l", (ox, iy + t / 2, oz), (ix, t / 2, iz)),
+        ("floor", (ox - w / 2, 0.0, (t - sink) / 2), (full_x, full_y, (t + sink) / 2)),
+        ("top", (ox - w / 2, 0.0, t + 2 * iz + w / 2), (full_x, full_y, w / 2)),
+        ("back", (-2 * ix - w / 2, 0.0, oz), (w / 2, full_y, iz)),
+        ("side_r", (ox, -iy - w / 2, oz), (ix, w / 2, iz)),
+        ("side_l", (ox, iy + w / 2, oz), (ix, w / 2, iz)),
     ]
     slab_xml = "\n".join(
-        f'<geom name="oven_{n}" class="furniture" type="box" pos="{p[0]:g} {p[1]:g} {p[2]:g}" '
-        f'size="{s[0]:g} {s[1]:g} {s[2]:g}" mass="5" {OVEN_RGBA}/>' for n, p, s in slabs)
-    door_len = 2 * iz + 2 * t                  # closed, it would cover the opening
+        f'<geom name="oven_{n}" class="furniture" {OVEN_COLLISION} type="box" '
+        f'pos="{p[0]:g} {p[1]:g} {p[2]:g}" size="{s[0]:g} {s[1]:g} {s[2]:g}" mass="5" {OVEN_RGBA}/>'
+        for n, p, s in slabs)
+    door_len = 2 * iz + t + w                  # closed, it would cover the opening
     handles = "\n".join(
         f'<geom name="tray_handle_{n}" class="object" type="box" size="{hx:g} {hy:g} {hz:g}" '
         f'pos="{c["handle_x"]:g} {s * c["handle_y"]:g} {-bz + c["handle_lift"] + hz:g}" {HANDLE_RGBA}/>'
@@ -135,12 +152,12 @@ class TakeOutTray(base.Task):
     tray_x = -c["front_gap"] - bx
     body = f"""
     <body name="oven" pos="0 0 {T}">
-      {_arm_frame.placement_joints("oven")}
+      {_arm_frame.placement_joints("oven", c["placement_damping"])}
       {slab_xml}
       <body name="oven_door" pos="0 0 {t / 2:g}">
         <joint name="oven_door_hinge" type="hinge" axis="0 -1 0" range="0 {c['door_range']:g}"
                damping="{c['door_damping']:g}" armature="0.01"/>
-        <geom name="oven_door_geom" class="furniture" type="box" pos="{door_len / 2:g} 0 0"
+        <geom name="oven_door_geom" class="furniture" {OVEN_COLLISION} type="box" pos="{door_len / 2:g} 0 0"
               size="{door_len / 2:g} {full_y:g} {t / 2:g}" mass="0.5" {DOOR_RGBA}/>
         <geom name="oven_door_bar" class="visual" type="capsule" size="0.008"
               fromto="{door_len - 0.02:g} {-iy + 0.03:g} {-t / 2 - 0.012:g} {door_len - 0.02:g} {iy - 0.03:g} {-t / 2 - 0.012:g}"
@@ -178,7 +195,12 @@ class TakeOutTray(base.Task):
     xy = front + jnp.array([cy * local[0] - sy * local[1], sy * local[0] + cy * local[1]])
     pose = jnp.concatenate([xy, jnp.array([self.rest_height()]), base.yaw_quat(tray_yaw)])
     qpos = qpos.at[self._tray_qpos:self._tray_qpos + 7].set(pose)
-    return qpos, {}
+    return qpos, {"carried": jnp.zeros((), bool)}
+
+  def update(self, data, info):
+    """Latches `carried`: both grippers have held the tray at once (after some keyframe)."""
+    both = jnp.all(info["held"] == self._slot)
+    return {"carried": info["task"]["carried"] | both}
 
   def tray_in_oven_frame(self, data) -> jax.Array:
     """The tray's centre in the oven frame [3] (origin on the table under the opening's centre)."""
@@ -191,7 +213,7 @@ class TakeOutTray(base.Task):
     z = data.xpos[self._tray][2]
     low = (z > T) & (z < self.rest_height() + c["rest_tolerance"])
     empty = jnp.all(info["held"] == -1)
-    return out & low & empty
+    return out & low & empty & info["task"]["carried"]
 
   # ---------------------------------------------------------------------------------------------
   def expert_action(self, data, info, k):
