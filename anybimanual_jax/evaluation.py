@@ -37,7 +37,7 @@ EVAL_SEED_OFFSET = 1_000_000
 
 # The paper's task groups (Table 2); tasks that are not registered are skipped.
 GROUPS = {
-    "Long": ("pick_plate", "pick_laptop", "put_in_fridge", "handover_item", "sweep_to_dustpan",
+    "Long": ("pick_plate", "pick_laptop", "put_in_fridge", "handover_item", "bimanual_sweep_to_dustpan",
              "take_out_tray", "handover_easy"),
     "Generalized": ("press_buttons", "handover_item"),
     "Sync": ("lift_ball", "lift_tray", "straighten_rope", "push_box"),

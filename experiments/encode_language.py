@@ -37,7 +37,7 @@ FALLBACK_BIMANUAL_INSTRUCTIONS: dict[str, tuple[str, ...]] = {
     "put_in_fridge": ("put the bottle into the fridge",),
     "press_buttons": tuple(f"push the {a} and {b} button" for a, b in _PRESS_BUTTON_PAIRS),
     "handover_item": tuple(f"hand over the {c} item" for c in _HANDOVER_COLOURS),
-    "sweep_to_dustpan": ("sweep the dust to the pan",),
+    "bimanual_sweep_to_dustpan": ("sweep the dust to the pan",),
     "take_out_tray": ("take tray out of oven",),
     "handover_easy": ("hand over the item",),
     "put_item_in_drawer": tuple(f"put the item into the {d} drawer" for d in ("top", "middle", "bottom")),

@@ -1,5 +1,6 @@
 """Bimanual tasks of part 2 (issue 9): pick_plate, pick_laptop (pick_plate's expert on a hinged
-laptop). Success conditions on hand-set states, random
+laptop), bimanual_sweep_to_dustpan (the unimanual sweep with a dustpan the other arm holds). Success
+conditions on hand-set states, random
 placement, and scripted-expert / no-op / random-keyframe episodes with physical plausibility checks.
 
 Structure and helpers as tests/test_tasks_sync.py (its episode runner, hand-set states and expert-path
@@ -21,6 +22,7 @@ import pytest
 from mujoco import mjx
 
 import envs
+from anybimanual_jax import evaluation
 from envs import robot
 from envs import scene as scene_lib
 from test_tasks_sync import check_states as sync_check_states
@@ -32,8 +34,17 @@ EXPERT, NOOP, RANDOM = 0, 1, 2
 RESET_BATCH = 16           # initial states: the placement spread needs more seeds than an episode batch
 assert RESET_BATCH % BATCH == 0
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
-TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"},
-         "pick_laptop": {"bodies": ("laptop",), "instruction": "pick up the notebook"}}
+# Per task: the bodies checked for plausibility and placement, the instruction, and what each arm
+# (right, left) holds at the end of the expert's episode (None: nothing).
+_DIRT = tuple(f"dirt{i}" for i in range(5))
+TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate",
+                        "expert_holds": (None, "plate")},
+         "pick_laptop": {"bodies": ("laptop",), "instruction": "pick up the notebook",
+                         "expert_holds": (None, "laptop")},
+         # The dustpan's origin is on the table (its walls stand on it): checked separately.
+         "bimanual_sweep_to_dustpan": {"bodies": ("broom", *_DIRT), "instruction": "sweep the dust to the pan",
+                                       "expert_holds": ("broom", "dustpan")}}
+TILT_TASKS = ("pick_plate", "pick_laptop")   # one arm tilts the slab for the other (PickPlate's expert)
 LID_SHUT_TOL = 0.03        # pick_laptop: the lid's hinge angle (rad) in the expert's keyframe states
 
 
@@ -65,6 +76,11 @@ def test_registered_with_reference_instructions():
     assert envs.REGISTRY[name].kind == "bimanual"
     assert envs.instructions(name) == (spec["instruction"],)
     assert envs.REGISTRY[name].num_expert_steps <= envs.REGISTRY[name].episode_length
+  # The paper's groups name the bimanual tasks (the unimanual sweep_to_dustpan has the short name).
+  for group, members in evaluation.GROUPS.items():
+    for name in members:
+      assert name not in envs.REGISTRY or envs.REGISTRY[name].kind == "bimanual", (group, name)
+  assert "bimanual_sweep_to_dustpan" in evaluation.GROUPS["Long"]
 
 
 def test_primitives_only(runner):
@@ -133,6 +149,53 @@ def test_pick_laptop_success_needs_height_and_a_grasp(runner):
   assert not ok(TABLE + 0.031, (-1, slot), tilt=0.3), "tilted on the table (the expert's grasp state)"
 
 
+def test_sweep_success_needs_all_dirt_in_the_pan_on_the_table(runner):
+  """All dirt inside the pan's volume (over its floor, below its back wall's top) and the pan down on
+  the table: whoever holds what does not matter."""
+  env = _env(runner, "bimanual_sweep_to_dustpan")
+  task, bound = env.task, env.task.bound
+  pan_adr = bound.free_qpos("dustpan")
+  dirt_adr = [bound.free_qpos(n) for n in _DIRT]
+  r = task.config["dirt_radius"]
+  pan_xy, yaw = np.array([0.22, 0.06]), np.pi / 2 + 0.1       # mouth towards -y, turned a little
+  c, s = np.cos(yaw), np.sin(yaw)
+  rot = np.array([[c, -s], [s, c]])
+  inside = [(0.03, -0.08), (0.03, 0.08), (-0.04, 0.0), (0.0, 0.04), (0.045, -0.03)]   # pan frame
+
+  def ok(pan_z=TABLE, moved=None, held=(-1, -1)):
+    edits = {pan_adr: [*pan_xy, pan_z, *_quat_z(yaw)]}
+    for i, adr in enumerate(dirt_adr):
+      xy, z = pan_xy + rot @ np.asarray(inside[i]), TABLE + r
+      if moved is not None and moved[0] == i:
+        xy, z = pan_xy + rot @ np.asarray(moved[1][:2]), moved[1][2]
+      edits[adr] = [*xy, z, 1.0, 0.0, 0.0, 0.0]
+    return bool(task.success(_hand_set(env, edits), _info(held)))
+
+  broom, pan = bound.slot("broom"), bound.slot("dustpan")
+  assert ok(), "all five in the pan"
+  assert ok(held=(broom, pan)), "all in, the arms still holding broom and pan"
+  assert ok(moved=(2, (-0.055, 0.1, TABLE + r))), "one just inside the mouth's corner"
+  assert not ok(moved=(2, (-0.07, 0.0, TABLE + r))), "one just outside the mouth"
+  assert not ok(moved=(4, (0.0, 0.125, TABLE + r))), "one beyond a side wall"
+  assert ok(moved=(3, (0.0, 0.04, TABLE + 0.035))), "one piled up (on the broom's head) in the pan"
+  assert not ok(moved=(0, (0.0, 0.0, TABLE + 0.05))), "one above the pan's walls (in the air)"
+  assert not ok(pan_z=TABLE + 0.03, held=(broom, pan)), "the pan held up over the dirt"
+
+
+def test_sweep_pan_starts_away_from_the_dirt(runner):
+  """The dustpan starts on the left arm's side, outside the reach of a sweep from where the dirt lies:
+  the left arm must bring it (its target, drawn at reset, lies beyond the cluster along +y)."""
+  env = _env(runner, "bimanual_sweep_to_dustpan")
+  state = runner(NOOP, seed=11, num_steps=0)[0]
+  bound = env.task.bound
+  pan = np.asarray(state.data.xpos[:, bound.body("dustpan")])
+  dirt = np.asarray(state.data.xpos[:, [bound.body(n) for n in _DIRT]])
+  target = np.asarray(state.info["task"]["pan_xy"])
+  assert (np.linalg.norm(pan[:, :2] - target, axis=-1) > 0.15).all()
+  assert (pan[:, 1] > dirt[..., 1].max(axis=1)).all() and (target[:, 1] > dirt[..., 1].max(axis=1)).all()
+  assert not np.asarray(jax.vmap(env.task.dirt_in_pan)(state.data)).any()
+
+
 def test_pick_laptop_lid_rests_closed_on_the_base():
   """The closed lid lies on the base (no gap, no overlap), its hinge at the closed end of its range,
   and the laptop rests on its riser on the table."""
@@ -158,6 +221,8 @@ def test_needs_the_tilt(runner):
   """The left arm's pinch on the slab (plate, laptop) as it rests (untilted) would put its open lower
   finger below the table top: the other arm's tilt is what makes the grasp possible."""
   env = runner.env
+  if env.name not in TILT_TASKS:
+    pytest.skip("no tilt in this task")
   task = env.task
   m = env.mj_model
   d = mujoco.MjData(m)
@@ -210,12 +275,15 @@ def test_expert(runner):
   closest = check_expert_paths(env, trace)
   print(f"closest approach of the arms along the expert's paths: {closest:.4f} m")
   held = np.asarray(state.info["held"])
-  slot = env.task.bound.slot(env.task.slab_body)
-  np.testing.assert_array_equal(held[:, 0], -1)       # the right arm only tilted it
-  np.testing.assert_array_equal(held[:, 1], slot)     # the left arm holds it
+  for arm, body in enumerate(TASKS[env.name]["expert_holds"]):   # pick: the right arm only tilted it
+    np.testing.assert_array_equal(held[:, arm], -1 if body is None else env.task.bound.slot(body))
   if env.name == "pick_laptop":                       # the lid stays shut all along
     lid = np.abs(_all_states(trace)[:, env.task.bound.joint_qpos("laptop_hinge")])
     assert lid.max() < LID_SHUT_TOL, f"the lid opened by {lid.max():.3f} rad"
+  if env.name == "bimanual_sweep_to_dustpan":         # the pan stands where the left arm set it down
+    pan = np.asarray(state.data.xpos[:, env.task.bound.body("dustpan")])
+    np.testing.assert_allclose(pan[:, :2], np.asarray(state.info["task"]["pan_xy"]), atol=0.01)
+    assert (np.abs(pan[:, 2] - TABLE) < 0.005).all(), pan[:, 2]
 
 
 def test_noop_never_succeeds_and_objects_rest(runner):

@@ -98,7 +98,6 @@ class SweepToDustpan(base.Task):
     c = self.config
     if not 1 <= c["num_dirt"] <= len(_DICE):
       raise ValueError(f"sweep_to_dustpan: num_dirt must be in 1..{len(_DICE)}, got {c['num_dirt']}")
-    hx, hy, hz = _HEAD_HALF
     px, py = _PAN_HALF
     pan_rgba, handle_rgba = 'rgba="0.3 0.45 0.6 1"', 'rgba="0.2 0.2 0.22 1"'
     pans = []
@@ -124,21 +123,7 @@ class SweepToDustpan(base.Task):
             size="{px:g} {_WALL:g} {_SIDE_HEIGHT / 2:g}" mass="0.1" {pan_rgba}/>
       {handle}
     </body>""")
-    r = c["dirt_radius"]
-    dirt = "".join(f"""
-    <body name="{n}" pos="{0.1 + 0.03 * i:g} 0.3 {T + r:g}">
-      <freejoint/>
-      <geom name="{n}_geom" class="object" type="sphere" size="{r:g}" condim="6" friction="0.8 0.02 {c['dirt_rolling_friction']:g}"
-            density="800" rgba="0.45 0.33 0.2 1"/>
-    </body>""" for i, n in enumerate(self.dirt_names()))
-    body = f"""
-    <body name="broom" pos="0.2 0.1 {T + hz:g}">
-      <freejoint/>
-      <geom name="broom_head" class="object" type="box" size="{hx:g} {hy:g} {hz:g}" density="1500"
-            rgba="0.85 0.7 0.25 1"/>
-      <geom name="broom_handle" class="object" type="capsule" fromto="0 0 {hz:g} 0 0 {_HANDLE_TOP:g}"
-            size="{_HANDLE_RADIUS:g}" density="300" rgba="0.5 0.3 0.15 1"/>
-    </body>{"".join(pans)}{dirt}"""
+    body = broom_xml() + "".join(pans) + dirt_xml(self.dirt_names(), c)
     return scene_lib.TaskAssets(worldbody=body, graspable=("broom",))
 
   def bind(self, bound):
@@ -194,57 +179,89 @@ class SweepToDustpan(base.Task):
     return jnp.all(self.dirt_in_pan(data)[info["variation"]])
 
   # ---------------------------------------------------------------------------------------------
-  def _sweep_line(self, data, v):
-    """Dirt centroid [2], sweep direction u [2] (towards the named dustpan's centre), pan centre [2]."""
-    dirt = data.xpos[self._dirt][:, :2]
-    centroid = dirt.mean(axis=0)
-    pan = data.xpos[self._pan[v]][:2]
-    d = pan - centroid
-    u = d / jnp.maximum(jnp.linalg.norm(d), 1e-6)
-    return dirt, centroid, u, pan
-
   def expert_action(self, data, info, k):
-    c = self.config
     v = info["variation"]
-    dirt, centroid, u, pan = self._sweep_line(data, v)
-    broom = data.xpos[self._broom]
-    broom_x = data.xmat[self._broom].reshape(3, 3)[:, 0]
-    broom_yaw = jnp.arctan2(broom_x[1], broom_x[0])
-    sweep_yaw = jnp.arctan2(u[1], u[0])
-    # Turn the broom (its head is symmetric) by the smaller of the two equivalent angles.
-    delta = _arm_frame.wrap(2 * (sweep_yaw - broom_yaw)) / 2
-    tcp = data.site_xpos[self._tcp]
-    tcp_rot = data.site_xmat[self._tcp].reshape(3, 3)
-    # Grasp: the hand's yaw after turning the broom by `delta` is the arm's natural one.
-    grasp_yaw = self.frame.yaw(_arm_frame.NATURAL_YAW) - delta
-    top = broom + data.xmat[self._broom].reshape(3, 3)[:, 2] * _HANDLE_TOP
-    grasp = top - jnp.array([0.0, 0.0, c["grasp_below_top"]])
-    down = base.top_down_quat(grasp_yaw)
-    # Sweep start: the head's face `start_gap` behind the rearmost dirt, centred on the line.
-    along = (dirt - centroid) @ u
-    back = jnp.min(along) - c["dirt_radius"] - _HEAD_HALF[0] - c["start_gap"]
-    head_z = T + c["sweep_clearance"] + _HEAD_HALF[2]
-    start = jnp.concatenate([centroid + back * u, jnp.array([head_z])])
-    rot = _arm_frame.rotz(delta)
-    carry_pos = start + rot @ (tcp - broom)
-    carry_quat = robot.mat_to_quat(rot @ tcp_rot)
-    # Sweeping: translate the hand (orientation kept) so the head moves along the line, in
-    # `_SWEEPS` equal shares of the remaining way (a keyframe's move takes a fixed time, so shorter
-    # moves are slower: a fast head kicks dirt over the others, off its ends and out of the pan).
-    # Once sweeping, the line runs from the head to the pan's centre (the dirt's centroid nears the
-    # pan's centre and stops giving a direction). The head stops short of the centre: dirt in a row
-    # in front of it must not be squeezed against the back wall.
-    to_pan = pan - broom[:2]
-    u_head = to_pan / jnp.maximum(jnp.linalg.norm(to_pan), 1e-6)
-    end = jnp.concatenate([pan - c["sweep_stop"] * u_head, jnp.array([head_z])])
-    left = jnp.maximum(2 + _SWEEPS - k, 0) + 1          # sweep keyframes left, this one included
-    head_goal = broom + (end - broom) / left
-    sweep_pos = tcp + (head_goal - broom).at[2].set(head_z - broom[2])
-    tcp_quat = robot.mat_to_quat(tcp_rot)
-    kk = jnp.clip(k, 0, 3)
-    pos = jnp.stack([grasp + jnp.array([0.0, 0.0, c["approach"]]), grasp, carry_pos, sweep_pos])[kk]
-    quat = jnp.stack([down, down, carry_quat, tcp_quat])[kk]
-    grip = jnp.where(k == 0, 1.0, 0.0)
-    ignore = jnp.where((k == 0) | (k == 2), 0.0, 1.0)
+    pos, quat, grip, ignore = sweep_keyframe(
+        data, k, self.config, broom=self._broom, dirt=self._dirt, pan_xy=data.xpos[self._pan[v]][:2],
+        tcp_site=self._tcp, natural_yaw=self.frame.yaw(_arm_frame.NATURAL_YAW))
     return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
                                       jnp.full(2, grip), jnp.full(2, ignore))
+
+
+# -------------------------------------------------------------------------------------------------
+# Broom, dirt and the sweeping arm's keyframes (shared with the bimanual sweep_to_dustpan).
+
+def broom_xml() -> str:
+  """MJCF of the free `broom` body (placed by `initialize`)."""
+  hx, hy, hz = _HEAD_HALF
+  return f"""
+    <body name="broom" pos="0.2 0.1 {T + hz:g}">
+      <freejoint/>
+      <geom name="broom_head" class="object" type="box" size="{hx:g} {hy:g} {hz:g}" density="1500"
+            rgba="0.85 0.7 0.25 1"/>
+      <geom name="broom_handle" class="object" type="capsule" fromto="0 0 {hz:g} 0 0 {_HANDLE_TOP:g}"
+            size="{_HANDLE_RADIUS:g}" density="300" rgba="0.5 0.3 0.15 1"/>
+    </body>"""
+
+
+def dirt_xml(names, config) -> str:
+  """MJCF of the free dirt spheres `names` (placed by `initialize`); config: dirt_radius,
+  dirt_rolling_friction."""
+  r = config["dirt_radius"]
+  return "".join(f"""
+    <body name="{n}" pos="{0.1 + 0.03 * i:g} 0.3 {T + r:g}">
+      <freejoint/>
+      <geom name="{n}_geom" class="object" type="sphere" size="{r:g}" condim="6" friction="0.8 0.02 {config['dirt_rolling_friction']:g}"
+            density="800" rgba="0.45 0.33 0.2 1"/>
+    </body>""" for i, n in enumerate(names))
+
+
+def sweep_keyframe(data, k, c, *, broom, dirt, pan_xy, tcp_site, natural_yaw):
+  """The sweeping arm's k-th keyframe (pos [3], quat [4], gripper_open, ignore_collisions), k = 0 ..
+  2 + _SWEEPS (the module docstring's expert): grasp the broom, carry it behind the dirt, sweep the
+  dirt towards `pan_xy` (the dustpan floor's centre). `c` holds the config keys of SweepToDustpan;
+  `broom`, `dirt` (array) are body ids, `tcp_site` the arm's TCP site, `natural_yaw` the world
+  top-down yaw at which the hand should end once the broom is turned to sweep."""
+  dirt_xy = data.xpos[dirt][:, :2]
+  centroid = dirt_xy.mean(axis=0)
+  d = pan_xy - centroid
+  u = d / jnp.maximum(jnp.linalg.norm(d), 1e-6)           # sweep direction: dirt -> pan
+  broom_pos = data.xpos[broom]
+  broom_rot = data.xmat[broom].reshape(3, 3)
+  broom_yaw = jnp.arctan2(broom_rot[1, 0], broom_rot[0, 0])
+  sweep_yaw = jnp.arctan2(u[1], u[0])
+  # Turn the broom (its head is symmetric) by the smaller of the two equivalent angles.
+  delta = _arm_frame.wrap(2 * (sweep_yaw - broom_yaw)) / 2
+  tcp = data.site_xpos[tcp_site]
+  tcp_rot = data.site_xmat[tcp_site].reshape(3, 3)
+  # Grasp: the hand's yaw after turning the broom by `delta` is the arm's natural one.
+  top = broom_pos + broom_rot[:, 2] * _HANDLE_TOP
+  grasp = top - jnp.array([0.0, 0.0, c["grasp_below_top"]])
+  down = base.top_down_quat(natural_yaw - delta)
+  # Sweep start: the head's face `start_gap` behind the rearmost dirt, centred on the line.
+  along = (dirt_xy - centroid) @ u
+  back = jnp.min(along) - c["dirt_radius"] - _HEAD_HALF[0] - c["start_gap"]
+  head_z = T + c["sweep_clearance"] + _HEAD_HALF[2]
+  start = jnp.concatenate([centroid + back * u, jnp.array([head_z])])
+  rot = _arm_frame.rotz(delta)
+  carry_pos = start + rot @ (tcp - broom_pos)
+  carry_quat = robot.mat_to_quat(rot @ tcp_rot)
+  # Sweeping: translate the hand (orientation kept) so the head moves along the line, in
+  # `_SWEEPS` equal shares of the remaining way (a keyframe's move takes a fixed time, so shorter
+  # moves are slower: a fast head kicks dirt over the others, off its ends and out of the pan).
+  # Once sweeping, the line runs from the head to the pan's centre (the dirt's centroid nears the
+  # pan's centre and stops giving a direction). The head stops short of the centre: dirt in a row
+  # in front of it must not be squeezed against the back wall.
+  to_pan = pan_xy - broom_pos[:2]
+  u_head = to_pan / jnp.maximum(jnp.linalg.norm(to_pan), 1e-6)
+  end = jnp.concatenate([pan_xy - c["sweep_stop"] * u_head, jnp.array([head_z])])
+  left = jnp.maximum(2 + _SWEEPS - k, 0) + 1          # sweep keyframes left, this one included
+  head_goal = broom_pos + (end - broom_pos) / left
+  sweep_pos = tcp + (head_goal - broom_pos).at[2].set(head_z - broom_pos[2])
+  tcp_quat = robot.mat_to_quat(tcp_rot)
+  kk = jnp.clip(k, 0, 3)
+  pos = jnp.stack([grasp + jnp.array([0.0, 0.0, c["approach"]]), grasp, carry_pos, sweep_pos])[kk]
+  quat = jnp.stack([down, down, carry_quat, tcp_quat])[kk]
+  grip = jnp.where(k == 0, 1.0, 0.0)
+  ignore = jnp.where((k == 0) | (k == 2), 0.0, 1.0)
+  return pos, quat, grip, ignore
