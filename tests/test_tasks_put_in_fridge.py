@@ -84,8 +84,9 @@ def test_door_shut_covers_the_opening_and_stays_where_it_is_left(runner):
   centre = R.T @ (door.xpos - d.body("fridge").xpos)
   half = m.geom("fridge_door_geom").size
   assert -0.03 < centre[0] + half[0] <= 0.0, "the door's inner face is just in front of the opening"
-  assert centre[1] - half[1] <= -fridge_lib.INNER_HALF_WIDTH and centre[1] + half[1] >= fridge_lib.INNER_HALF_WIDTH
-  assert centre[2] - half[2] <= fridge_lib.FLOOR and centre[2] + half[2] >= fridge_lib.FLOOR + fridge_lib.INNER_HEIGHT
+  w, floor, top = fridge_lib.INNER_HALF_WIDTH, fridge_lib.FLOOR, fridge_lib.FLOOR + fridge_lib.INNER_HEIGHT
+  assert centre[1] - half[1] <= -w and centre[1] + half[1] >= w, "across the opening's width"
+  assert centre[2] - half[2] <= floor and centre[2] + half[2] >= top, "over the opening's height"
   d.qpos[jnt.qposadr[0]] = 1.0
   mujoco.mj_forward(m, d)
   for _ in range(400):   # 2 s

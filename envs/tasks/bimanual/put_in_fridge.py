@@ -25,7 +25,8 @@ Expert keyframes (computed from the current state):
      left: straight into the grasp and close;
   2-4. right: swings the door open along its arc, the hand's pose turned about the hinge axis, to
      the angles in `swing` (closed loop: from the angle reached); left: lifts the bottle straight up
-     to the carry height (its foot `place_drop` above the fridge floor) (2), then holds (the door's sweep covers the space in front of the opening until it is open);
+     to the carry height, its foot `place_drop` above the fridge floor (2), then holds (until the
+     door is open its sweep covers the space in front of the opening);
   5. left: in front of the opening (`preinsert` m out along the fridge's axis), at the carry height;
   6. left: straight in until the bottle's centre is `place_depth` inside, and opens: the bottle drops
      the last centimetre onto the fridge floor;
