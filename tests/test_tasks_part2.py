@@ -1,5 +1,7 @@
 """Bimanual tasks of part 2 (issue 9): pick_plate, pick_laptop (pick_plate's expert on a hinged
-laptop), bimanual_sweep_to_dustpan (the unimanual sweep with a dustpan the other arm holds). Success
+laptop), bimanual_sweep_to_dustpan (the unimanual sweep with a dustpan the other arm holds).
+put_in_fridge and take_out_tray have their own modules (tests/test_tasks_put_in_fridge.py,
+tests/test_tasks_take_out_tray.py). Success
 conditions on hand-set states, random
 placement, and scripted-expert / no-op / random-keyframe episodes with physical plausibility checks.
 
@@ -294,7 +296,8 @@ def test_noop_never_succeeds_and_objects_rest(runner):
   arm = env.index.arm_qpos_adr.ravel()
   np.testing.assert_allclose(trace["after"][-1][:, arm],
                              np.broadcast_to(np.tile(robot.HOME_Q, 2), (BATCH, 14)), atol=0.02)
-  for name in TASKS[env.name]["bodies"]:
+  spec = TASKS[env.name]
+  for name in spec.get("free_bodies", spec["bodies"]):
     adr = env.task.bound.free_qpos(name)
     moved = np.linalg.norm(trace["after"][-1][:, adr:adr + 3] - trace["before"][0][:, adr:adr + 3], axis=-1)
     assert moved.max() < 0.003, f"{name} drifted {moved.max():.4f} m while nothing touched it"
