@@ -103,14 +103,7 @@ class BimanualSweepToDustpan(base.Task):
     pan = f"""
     <body name="dustpan" pos="0.3 0.3 {T}">
       <freejoint/>
-      <geom name="dustpan_floor" class="visual" type="box" pos="0 0 0.0008" size="{px:g} {py:g} 0.0008"
-            {rgba}/>
-      <geom name="dustpan_back" class="object" type="box" pos="{px + _WALL:g} 0 {_BACK_HEIGHT / 2:g}"
-            size="{_WALL:g} {py + 2 * _WALL:g} {_BACK_HEIGHT / 2:g}" mass="0.1" {rgba}/>
-      <geom name="dustpan_side_l" class="object" type="box" pos="0 {py + _WALL:g} {_SIDE_HEIGHT / 2:g}"
-            size="{px:g} {_WALL:g} {_SIDE_HEIGHT / 2:g}" mass="0.05" {rgba}/>
-      <geom name="dustpan_side_r" class="object" type="box" pos="0 {-py - _WALL:g} {_SIDE_HEIGHT / 2:g}"
-            size="{px:g} {_WALL:g} {_SIDE_HEIGHT / 2:g}" mass="0.05" {rgba}/>
+      {unimanual_sweep.dustpan_geoms("dustpan", _BACK_HEIGHT, "object", (None, 0.1, 0.05), rgba)}
       <geom name="dustpan_handle" class="object" type="capsule" fromto="{px + 2 * _WALL:g} 0 {hz:g} {h1:g} 0 {hz:g}"
             size="{_HANDLE_RADIUS:g}" mass="0.05" {handle_rgba}/>
     </body>"""

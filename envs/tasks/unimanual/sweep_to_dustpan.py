@@ -98,7 +98,7 @@ class SweepToDustpan(base.Task):
     c = self.config
     if not 1 <= c["num_dirt"] <= len(_DICE):
       raise ValueError(f"sweep_to_dustpan: num_dirt must be in 1..{len(_DICE)}, got {c['num_dirt']}")
-    px, py = _PAN_HALF
+    px = _PAN_HALF[0]
     pan_rgba, handle_rgba = 'rgba="0.3 0.45 0.6 1"', 'rgba="0.2 0.2 0.22 1"'
     pans = []
     for p in PANS:
@@ -113,14 +113,7 @@ class SweepToDustpan(base.Task):
       pans.append(f"""
     <body name="dustpan_{p}" pos="0 0 {T}">
       {_arm_frame.placement_joints(f"dustpan_{p}")}
-      <geom name="dustpan_{p}_floor" class="visual" type="box" pos="0 0 0.0008" size="{px:g} {py:g} 0.0008"
-            mass="0.2" {pan_rgba}/>
-      <geom name="dustpan_{p}_back" class="furniture" type="box" pos="{px + _WALL:g} 0 {back / 2:g}"
-            size="{_WALL:g} {py + 2 * _WALL:g} {back / 2:g}" mass="0.2" {pan_rgba}/>
-      <geom name="dustpan_{p}_side_l" class="furniture" type="box" pos="0 {py + _WALL:g} {_SIDE_HEIGHT / 2:g}"
-            size="{px:g} {_WALL:g} {_SIDE_HEIGHT / 2:g}" mass="0.1" {pan_rgba}/>
-      <geom name="dustpan_{p}_side_r" class="furniture" type="box" pos="0 {-py - _WALL:g} {_SIDE_HEIGHT / 2:g}"
-            size="{px:g} {_WALL:g} {_SIDE_HEIGHT / 2:g}" mass="0.1" {pan_rgba}/>
+      {dustpan_geoms(f"dustpan_{p}", back, "furniture", (0.2, 0.2, 0.1), pan_rgba)}
       {handle}
     </body>""")
     body = broom_xml() + "".join(pans) + dirt_xml(self.dirt_names(), c)
@@ -189,7 +182,25 @@ class SweepToDustpan(base.Task):
 
 
 # -------------------------------------------------------------------------------------------------
-# Broom, dirt and the sweeping arm's keyframes (shared with the bimanual sweep_to_dustpan).
+# The dustpan's geoms, the broom, the dirt and the sweeping arm's keyframes (shared with the bimanual
+# sweep_to_dustpan).
+
+def dustpan_geoms(prefix: str, back_height: float, geom_class: str, masses, rgba: str) -> str:
+  """The geoms of a dustpan, in its body's frame (x from the mouth to the back wall): a thin floor (no
+  contact) of half size _PAN_HALF, a back wall `back_height` high and two low side walls, all of class
+  `geom_class`. `masses`: (floor, back wall, each side wall) in kg; a None floor mass leaves the
+  floor's mass to MuJoCo's default density."""
+  px, py = _PAN_HALF
+  floor, back, side = masses
+  floor_mass = "" if floor is None else f' mass="{floor:g}"'
+  return f"""<geom name="{prefix}_floor" class="visual" type="box" pos="0 0 0.0008" size="{px:g} {py:g} 0.0008"{floor_mass} {rgba}/>
+      <geom name="{prefix}_back" class="{geom_class}" type="box" pos="{px + _WALL:g} 0 {back_height / 2:g}"
+            size="{_WALL:g} {py + 2 * _WALL:g} {back_height / 2:g}" mass="{back:g}" {rgba}/>
+      <geom name="{prefix}_side_l" class="{geom_class}" type="box" pos="0 {py + _WALL:g} {_SIDE_HEIGHT / 2:g}"
+            size="{px:g} {_WALL:g} {_SIDE_HEIGHT / 2:g}" mass="{side:g}" {rgba}/>
+      <geom name="{prefix}_side_r" class="{geom_class}" type="box" pos="0 {-py - _WALL:g} {_SIDE_HEIGHT / 2:g}"
+            size="{px:g} {_WALL:g} {_SIDE_HEIGHT / 2:g}" mass="{side:g}" {rgba}/>"""
+
 
 def broom_xml() -> str:
   """MJCF of the free `broom` body (placed by `initialize`)."""
