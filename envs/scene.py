@@ -29,6 +29,7 @@ class TaskAssets:
   worldbody: str = ""
   graspable: tuple[str, ...] = ()   # body names the grippers can attach
   assets: str = ""                  # extra <asset> content (materials)
+  equality: str = ""                # extra <equality> content (e.g. connects between free bodies)
   # Per graspable body: how far (m) the TCP may be outside the body's geoms when the gripper closes
   # and still attach it. None = the controller's default (ControllerConfig.grasp_margin) for all.
   grasp_margins: tuple[float, ...] | None = None
@@ -131,6 +132,7 @@ def scene_xml(task: TaskAssets, config: SceneConfig = SceneConfig()) -> str:
   </worldbody>
   <equality>
     {welds}
+    {task.equality}
   </equality>
   <actuator>
     {"".join(arms_act)}

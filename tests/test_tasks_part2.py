@@ -1,6 +1,7 @@
 """Bimanual tasks of part 2 (issue 9): pick_plate, pick_laptop (pick_plate's expert on a hinged
 laptop), bimanual_sweep_to_dustpan (the unimanual sweep with a dustpan the other arm holds),
-put_in_fridge (a hinged door, then a bottle) and take_out_tray (an oven whose door starts open).
+put_in_fridge (a hinged door, then a bottle), take_out_tray (an oven whose door starts open) and
+straighten_rope (a chain of free capsules tied by connect equalities).
 Success conditions on hand-set states, the fixtures at rest, random placement, and scripted-expert /
 no-op / random-keyframe episodes with physical plausibility checks.
 
@@ -25,6 +26,7 @@ from mujoco import mjx
 import envs
 from anybimanual_jax import evaluation
 from envs import robot
+from envs import rollout
 from envs import scene as scene_lib
 from envs.tasks.bimanual import put_in_fridge as fridge_lib
 from envs.tasks.unimanual._arm_frame import placement_qpos
@@ -61,10 +63,13 @@ TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"
          "take_out_tray": {"bodies": ("tray",), "placed": ("tray", "oven"),
                            "instruction": "take tray out of oven", "expert_holds": (None, None),
                            "still_joints": ("oven_door_hinge",),
-                           "random_known_overlap": (("oven_", "tray_"), KNOWN_SQUEEZE)}}
+                           "random_known_overlap": (("oven_", "tray_"), KNOWN_SQUEEZE)},
+         "straighten_rope": {"bodies": ("rope0", "rope5", "rope10"), "instruction": "straighten the rope",
+                             "expert_holds": (None, None), "free_bodies": ("rope0",)}}
 TILT_TASKS = ("pick_plate", "pick_laptop")   # one arm tilts the slab for the other (PickPlate's expert)
 LID_SHUT_TOL = 0.03        # pick_laptop: the lid's hinge angle (rad) in the expert's keyframe states
 FRIDGE_OPEN_ANGLE = 1.2    # put_in_fridge: the expert's door ends at least this open (rad)
+CONNECT_TOL = 0.005        # straighten_rope: a segment's start this close to the previous one's end
 OVEN_DOOR_TOL = 0.02       # take_out_tray: the door stays at its open limit (rad) in the expert's states
 
 
@@ -407,6 +412,89 @@ def test_needs_the_tilt(runner):
   lowest = min(mujoco.mj_geomDistance(m, d, m.geom(g).id, table, 0.05, fromto)
                for g in robot.arm_geoms("left").end_effector)
   assert lowest < -0.003, f"the untilted grasp clears the table by {lowest:.4f} m"
+
+
+def _straight_rope(env, right_end_xy, heading, z=TABLE + 0.008):
+  """qpos edits: the rope straight along `heading`, its first end segment's centre at `right_end_xy`."""
+  task, bound = env.task, env.task.bound
+  s = task.config["segment_length"]
+  direction = np.array([np.cos(heading), np.sin(heading)])
+  start = np.asarray(right_end_xy) - direction * s / 2
+  return {bound.free_qpos(f"rope{i}"): [*(start + i * s * direction), z, *_quat_z(heading)]
+          for i in range(task.config["num_segments"])}
+
+
+def test_rope_success_needs_both_ends_in_their_zones(runner):
+  """Each end segment's centre inside its own zone (xy, the zone's half size), low on the table."""
+  env = _env(runner, "straighten_rope")
+  task, bound = env.task, env.task.bound
+  n, s, h = task.config["num_segments"], task.config["segment_length"], task.config["zone_half_size"]
+  span = (n - 1) * s                                   # between the end segments' centres
+  zone = {arm: (bound.joint_qpos(f"zone_{arm}_x"), bound.joint_qpos(f"zone_{arm}_y")) for arm in robot.ARMS}
+
+  def ok(right_zone, left_zone, rope_xy=(0.23, -span / 2), heading=np.pi / 2, z=TABLE + 0.008):
+    edits = _straight_rope(env, rope_xy, heading, z)
+    for arm, xy in (("right", right_zone), ("left", left_zone)):
+      edits[zone[arm][0]], edits[zone[arm][1]] = xy[0], xy[1]
+    return bool(task.success(_hand_set(env, edits), _info()))
+
+  right, left = (0.23, -span / 2), (0.23, span / 2)
+  assert ok(right, left), "straight, both ends on their zones' centres"
+  assert ok((0.23 + h - 0.005, -span / 2), (0.23 - h + 0.005, span / 2 + h - 0.005)), "near the edges"
+  assert not ok(right, (0.23, span / 2 + h + 0.005)), "the left end short of its zone"
+  assert not ok((0.23 + h + 0.005, -span / 2), left), "the right end beside its zone"
+  assert not ok(left, right), "each end in the other arm's zone"
+  assert not ok(right, left, z=TABLE + 0.05), "held up straight over the zones"
+  assert not ok(right, left, rope_xy=(0.23 - span / 2, 0.0), heading=0.0), "straight, across the zones"
+
+
+def test_rope_reset_shape(runner):
+  """At reset the rope lies flat on the table, its segments connected end to end (each joint where the
+  previous segment ends), and both ends outside their zones."""
+  env = _env(runner, "straighten_rope")
+  task = env.task
+  state = runner(NOOP, seed=13, num_steps=0)[0]
+  s = task.config["segment_length"]
+  segments = [task.bound.body(name) for name in task.segment_names()]
+  pos = np.asarray(state.data.xpos[:, segments])                          # segment starts [B, n, 3]
+  axis = np.asarray(state.data.xmat[:, segments]).reshape(*pos.shape[:2], 3, 3)[..., 0]
+  np.testing.assert_allclose(pos[:, 1:], pos[:, :-1] + s * axis[:, :-1], atol=1e-5)
+  np.testing.assert_allclose(pos[..., 2], TABLE + task.config["radius"], atol=1e-4)
+  assert not np.asarray(jax.vmap(task.ends_in_zones)(state.data)).any()
+  gap = np.linalg.norm(np.diff(np.asarray(jax.vmap(task.end_points)(state.data))[:, :, :2], axis=1), axis=-1)
+  assert (gap > 0.15).all() and (gap < 0.25).all(), gap
+
+
+@pytest.mark.slow
+def test_rope_stays_connected_and_finite_under_random_substeps():
+  """Issue 9: the rope stays connected (each segment's start within CONNECT_TOL of where the previous
+  one ends: the connects are soft constraints) and NaN-free under 5,000 random-controller substeps
+  (36 random keyframes of 140 substeps, one env, no early stop)."""
+  env = envs.load("straighten_rope", render=False)
+  task = env.task
+  segments = jnp.array([task.bound.body(name) for name in task.segment_names()])
+  num_keyframes = -(-5000 // env.config.controller.substeps)
+
+  def run(key):
+    state = env.reset(jax.random.fold_in(key, 0), jnp.int32(0))
+
+    def one(state, k):
+      action = rollout.random_policy(env, state, jax.random.fold_in(key, k + 1))
+      state = env.step(state, action)
+      return state, (state.data.qpos, state.data.xpos[segments], state.data.xmat[segments])
+
+    return jax.lax.scan(one, state, jnp.arange(num_keyframes))
+
+  state, (qpos, pos, mat) = jax.jit(run)(jax.random.key(21))
+  qpos, pos = np.asarray(qpos), np.asarray(pos)
+  assert qpos.shape[0] * env.config.controller.substeps >= 5000
+  assert np.isfinite(qpos).all() and np.isfinite(np.asarray(state.data.qvel)).all()
+  assert not np.asarray(state.metrics["physics_diverged"])
+  axis = np.asarray(mat).reshape(*pos.shape[:2], 3, 3)[..., 0]
+  s = task.config["segment_length"]
+  gap = np.linalg.norm(pos[:, 1:] - (pos[:, :-1] + s * axis[:, :-1]), axis=-1)
+  assert gap.max() < CONNECT_TOL, f"the rope stretched {gap.max():.4f} m at a connect"
+  assert (pos[..., 2] > -0.05).all() and (pos[..., 2] < 1.8).all()
 
 
 def _reset_states(runner):

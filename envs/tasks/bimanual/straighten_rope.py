@@ -1,8 +1,10 @@
 """`straighten_rope` (RLBench2 bimanual_straighten_rope): "straighten the rope". A sync task.
 
-The rope is a chain of `num_segments` capsules (`rope0` .. `rope{N-1}`, each `segment_length` long) on
-ball joints (damped, with armature: stable at the scene's 5 ms step), the first one on a free joint.
-Its segments collide with the table, the floor, the grippers and the arms, not with each other (MJX
+The rope is a chain of `num_segments` capsules (`rope0` .. `rope{N-1}`, each `segment_length` long),
+each a free body, the end of one tied to the start of the next by a `connect` equality (a ball-socket
+constraint). Not a kinematic chain of ball joints: MJX on CPU took 377 ms per step for 11 capsules on
+ball joints alone (no contacts, batch 4) against 0.33 ms for 11 free capsules (2026-12-17), and 580 vs
+27 ms for the whole scene against bimanual_sweep_to_dustpan's. Its segments collide with the table, the floor, the grippers and the arms, not with each other (MJX
 evaluates every allowed pair at every substep; a rope lying on the table does not cross itself). The
 rope starts crumpled on the table in an S (its heading a sine of amplitude `wave` over one period, the
 S or its mirror image at random): its end segments lie on the line between them, along y, 0.16-0.23 m
@@ -53,9 +55,9 @@ class StraightenRope(base.Task):
         "num_segments": 11,
         "segment_length": 0.04,
         "radius": 0.008,
-        "joint_damping": 0.004,
-        "joint_armature": 0.0002,
         "density": 1500.0,
+        "joint_damping": 0.004,        # the segments' free joints: damped, with armature (the light
+        "joint_armature": 0.0002,      # capsules' tiny inertia is unstable at the 5 ms step without)
         "centre_x": (0.20, 0.26), "centre_y": (-0.02, 0.02),
         "chord_yaw": 0.15,             # jitter of the ends' axis about y
         "wave": (1.3, 1.6),            # amplitude (rad) of the S's heading wave
@@ -66,7 +68,8 @@ class StraightenRope(base.Task):
         # expert
         "approach": 0.08,
         "grasp_above": 0.005,          # TCP this far above the end segment's axis (inside the capsule)
-        "carry_height": 0.03,          # end segment centre above the table at the end of the carry
+        "carry_height": 0.05,          # end segment centre above the table at the end of the carry
+                                       # (above max_height: carried, not yet laid down)
     }
 
   def instructions(self):
@@ -83,18 +86,15 @@ class StraightenRope(base.Task):
       raise ValueError(f"straighten_rope: num_segments must be >= 3, got {n}")
     geom = (f'type="capsule" fromto="0 0 0 {s:g} 0 0" size="{r:g}" density="{c["density"]:g}" '
             f'contype="{_ROPE_CONTYPE}" conaffinity="{_ROPE_CONAFFINITY}" condim="3"')
-    joint = f'type="ball" damping="{c["joint_damping"]:g}" armature="{c["joint_armature"]:g}"'
     rgba = ('rgba="0.85 0.25 0.2 1"', 'rgba="0.9 0.75 0.3 1"')
-    xml = ""
-    for i in reversed(range(n)):   # innermost (last) segment first
-      head = ('<freejoint/>' if i == 0 else f'<joint name="rope{i}_joint" {joint}/>')
-      pos = f"0.2 -0.2 {T + r:g}" if i == 0 else f"{s:g} 0 0"
-      colour = rgba[0] if i in (0, n - 1) else rgba[1]     # the ends are red
-      xml = f"""
-    <body name="rope{i}" pos="{pos}">
-      {head}
-      <geom name="rope{i}_geom" {geom} {colour}/>{xml}
-    </body>"""
+    # Straight along x in the model (the connects' anchors are computed there); `initialize` lays it out.
+    xml = "".join(f"""
+    <body name="rope{i}" pos="{0.2 + i * s:g} -0.2 {T + r:g}">
+      <joint type="free" damping="{c["joint_damping"]:g}" armature="{c["joint_armature"]:g}"/>
+      <geom name="rope{i}_geom" {geom} {rgba[0] if i in (0, n - 1) else rgba[1]}/>
+    </body>""" for i in range(n))   # the ends are red
+    connects = "".join(f'\n    <connect name="rope{i}_{i + 1}" body1="rope{i}" body2="rope{i + 1}" anchor="{s:g} 0 0"/>'
+                       for i in range(n - 1))
     h = c["zone_half_size"]
     zones = "".join(f"""
     <body name="zone_{arm}" pos="0 0 {T + 0.0005:g}">
@@ -103,15 +103,14 @@ class StraightenRope(base.Task):
       <geom name="zone_{arm}_geom" class="visual" type="box" size="{h:g} {h:g} 0.0005" mass="0.01"
             rgba="0.2 0.7 0.3 1"/>
     </body>""" for arm in robot.ARMS)
-    return scene_lib.TaskAssets(worldbody=xml + zones, graspable=("rope0", f"rope{n - 1}"))
+    return scene_lib.TaskAssets(worldbody=xml + zones, graspable=("rope0", f"rope{n - 1}"), equality=connects)
 
   def bind(self, bound):
     super().bind(bound)
     names = self.segment_names()
     self._segments = jnp.array([bound.body(b) for b in names])
     self._ends = jnp.array([bound.body(names[0]), bound.body(names[-1])])     # right, left
-    self._free = bound.free_qpos(names[0])
-    self._ball = [bound.joint_qpos(f"rope{i}_joint") for i in range(1, len(names))]
+    self._free = [bound.free_qpos(name) for name in names]
     self._zone_qpos = [(bound.joint_qpos(f"zone_{a}_x"), bound.joint_qpos(f"zone_{a}_y")) for a in robot.ARMS]
     self._zone = jnp.array([bound.body(f"zone_{a}") for a in robot.ARMS])
     self._tcp = bound.index.tcp_site
@@ -128,11 +127,10 @@ class StraightenRope(base.Task):
     headings = chord + amplitude * jnp.sin(2 * jnp.pi * jnp.arange(n) / (n - 1))
     steps = s * jnp.stack([jnp.cos(headings), jnp.sin(headings)], axis=-1)
     points = jnp.concatenate([jnp.zeros((1, 2)), jnp.cumsum(steps, axis=0)])   # joint points [n+1, 2]
-    start = centre - (points[0] + points[-1]) / 2
-    qpos = qpos.at[self._free:self._free + 7].set(jnp.concatenate([
-        start, jnp.array([T + c["radius"]]), base.yaw_quat(headings[0])]))
-    for i, adr in enumerate(self._ball):    # joint i + 1 turns segment i + 1 relative to segment i
-      qpos = qpos.at[adr:adr + 4].set(base.yaw_quat(headings[i + 1] - headings[i]))
+    points = points + centre - (points[0] + points[-1]) / 2
+    for i, adr in enumerate(self._free):     # segment i from joint point i along heading i
+      qpos = qpos.at[adr:adr + 7].set(jnp.concatenate([
+          points[i], jnp.array([T + c["radius"]]), base.yaw_quat(headings[i])]))
     zone_y = base.uniform(k[5], *c["zone_y"], (2,)) * jnp.array([-1.0, 1.0])   # right at -y
     zone_x = base.uniform(k[6], *c["zone_x"], (2,))
     for arm, (ax, ay) in enumerate(self._zone_qpos):
