@@ -4,11 +4,11 @@ The rope is a chain of `num_segments` capsules (`rope0` .. `rope{N-1}`, each `se
 each a free body, the end of one tied to the start of the next by a `connect` equality (a ball-socket
 constraint). Not a kinematic chain of ball joints: MJX on CPU took 377 ms per step for 11 capsules on
 ball joints alone (no contacts, batch 4) against 0.33 ms for 11 free capsules (2026-12-17), and 580 vs
-27 ms for the whole scene against bimanual_sweep_to_dustpan's. Its segments collide with the table, the floor, the grippers and the arms, not with each other (MJX
-evaluates every allowed pair at every substep; a rope lying on the table does not cross itself). The
-rope starts crumpled on the table in an S (its heading a sine of amplitude `wave` over one period, the
-S or its mirror image at random): its end segments lie on the line between them, along y, 0.16-0.23 m
-apart. Two square target zones
+27 ms for the whole scene against bimanual_sweep_to_dustpan's. Its segments collide with the table,
+the floor, the grippers and the arms, not with each other (MJX evaluates every allowed pair at every
+substep; a rope lying on the table does not cross itself). The rope starts crumpled on the table in an
+S (its heading a sine of amplitude `wave` over one period, the S or its mirror image at random): its
+end segments lie on the line between them, along y, 0.16-0.23 m apart. Two square target zones
 (visual, on x/y slide joints) lie beyond the ends, the right arm's at -y, the left arm's at +y.
 
 Success: the centre of each end segment (`rope0`, the right arm's, and `rope{N-1}`, the left arm's)
@@ -93,8 +93,8 @@ class StraightenRope(base.Task):
       <joint type="free" damping="{c["joint_damping"]:g}" armature="{c["joint_armature"]:g}"/>
       <geom name="rope{i}_geom" {geom} {rgba[0] if i in (0, n - 1) else rgba[1]}/>
     </body>""" for i in range(n))   # the ends are red
-    connects = "".join(f'\n    <connect name="rope{i}_{i + 1}" body1="rope{i}" body2="rope{i + 1}" anchor="{s:g} 0 0"/>'
-                       for i in range(n - 1))
+    connects = "".join(f'\n    <connect name="rope{i}_{i + 1}" body1="rope{i}" body2="rope{i + 1}" '
+                       f'anchor="{s:g} 0 0"/>' for i in range(n - 1))
     h = c["zone_half_size"]
     zones = "".join(f"""
     <body name="zone_{arm}" pos="0 0 {T + 0.0005:g}">
@@ -108,7 +108,6 @@ class StraightenRope(base.Task):
   def bind(self, bound):
     super().bind(bound)
     names = self.segment_names()
-    self._segments = jnp.array([bound.body(b) for b in names])
     self._ends = jnp.array([bound.body(names[0]), bound.body(names[-1])])     # right, left
     self._free = [bound.free_qpos(name) for name in names]
     self._zone_qpos = [(bound.joint_qpos(f"zone_{a}_x"), bound.joint_qpos(f"zone_{a}_y")) for a in robot.ARMS]
