@@ -11,7 +11,11 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from envs import tasks as _tasks
+from envs import cpu_linalg
+
+cpu_linalg.install()   # before anything compiles: see envs/cpu_linalg.py (a jaxlib < 0.11.2 deadlock)
+
+from envs import tasks as _tasks  # noqa: E402
 from envs.controller import ACTION_SHAPE, ControllerConfig, make_action
 from envs.env import Env, EnvConfig, State, load
 from envs.tasks.base import REGISTRY, Task, register
