@@ -7,7 +7,8 @@ For each task: compile the batched expert rollout once (timed separately; `--com
 at a time), run it once untimed, then time generating
 `--episodes` episodes (seeds 0..N-1, balanced variations) including the transfer of the recorded
 observations to the host and their conversion to the storage dtypes (not the disk writes). Reports the
-expert's success rate on those seeds, and prints a Markdown table.
+expert's success rate on those seeds and the physics substeps simulated per second (every episode of a
+batch runs the expert's `num_expert_steps` keyframes; rendering included), and prints a Markdown table.
 """
 from __future__ import annotations
 
@@ -52,8 +53,10 @@ def time_task(env, run, episodes: int, batch_size: int) -> dict:
                                var[: min(batch_size, episodes - start)])
     succeeded += len(eps)
   seconds = time.perf_counter() - t0
+  batches = -(-episodes // batch_size)
+  substeps = batches * batch_size * env.task.num_expert_steps * env.controller.config.substeps
   return {"episodes": episodes, "succeeded": succeeded, "seconds": seconds,
-          "demos_per_min": 60 * episodes / seconds}
+          "demos_per_min": 60 * episodes / seconds, "substeps_per_s": substeps / seconds}
 
 
 def main(argv=None) -> list[dict]:
@@ -76,13 +79,14 @@ def main(argv=None) -> list[dict]:
       {t: functools.partial(compile_task, t, batch_size, args.image_size) for t in tasks},
       args.compile_workers)
   print(f"compiled {len(tasks)} tasks in {time.perf_counter() - t0:.0f} s\n")
-  print("| task | demos/min | seconds | compile s | expert success |")
-  print("|---|---:|---:|---:|---:|")
+  print("| task | demos/min | physics substeps/s | seconds | compile s | expert success |")
+  print("|---|---:|---:|---:|---:|---:|")
   rows = []
   for task, ((env, run), compile_s) in compiled.items():
     r = {"task": task, "compile_s": compile_s, **time_task(env, run, args.episodes, batch_size)}
     rows.append(r)
-    print(f"| {task} | {r['demos_per_min']:,.0f} | {r['seconds']:.1f} | {r['compile_s']:.0f} | "
+    print(f"| {task} | {r['demos_per_min']:,.0f} | {r['substeps_per_s']:,.0f} | {r['seconds']:.1f} | "
+          f"{r['compile_s']:.0f} | "
           f"{r['succeeded']}/{r['episodes']} |", flush=True)
     if args.json:
       fileio.atomic_write_text(args.json, json.dumps(rows, indent=1))
