@@ -1,7 +1,7 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
-sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer. (stack_blocks and drag_stick
-are parked as envs/tasks/unimanual/*.py.wip, their tests in tests/test_tasks_unimanual_wip.py.wip:
-their experts are below the 95% bar; see the issue notes.)
+sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick. (stack_blocks is
+parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
+its expert is below the 95% bar; see the issue notes.)
 
 Success conditions on hand-set states (so that they cannot hold by accident, and each variation checks
 its own object); the left-arm layout is the right-arm one turned by a half turn; scripted-expert,
@@ -36,7 +36,7 @@ from envs.tasks.unimanual import _arm_frame
 
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
-         "put_in_drawer")
+         "put_in_drawer", "drag_stick")
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
 MAX_VARIATIONS = 6             # at most this many variations in a batch (spread over all of them)
@@ -176,6 +176,8 @@ def test_registered_with_reference_templates():
   assert "push the blue button, then the red button, then the green button" in buttons
   assert envs.instructions("put_in_drawer") == tuple(
       f"put the item in the {d} drawer" for d in ("top", "middle", "bottom"))
+  assert envs.instructions("drag_stick") == tuple(
+      f"use the stick to drag the cube onto the {c} target" for c in ("red", "green", "blue", "yellow"))
 
 
 # -------------------------------------------------------------------------------------------------
@@ -245,6 +247,26 @@ def test_slide_block_success_needs_the_block_on_the_named_target(envs_by_task):
     assert _success(env, d, v), "block centre inside the area, near its corner"
     _set_free(env, d, "block", [centre[0], centre[1], z + 0.08])
     assert not _success(env, d, v), "block held above the target"
+
+
+def test_drag_stick_success_needs_the_cube_resting_on_the_named_target(envs_by_task):
+  env = envs_by_task["drag_stick"]
+  task = env.task
+  z = T + task.config["cube_half"]
+  half = task.config["success_half"]
+  for v in range(4):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "the cube starts off every target"
+    targets = [d.geom_xpos[int(g)].copy() for g in task._target_geom]
+    for t, centre in enumerate(targets):
+      _set_free(env, d, "cube", [centre[0], centre[1], z])
+      assert _success(env, d, v) == (t == v), f"variation {v}: cube on target {t}"
+    centre = targets[v]
+    rot = d.geom_xmat[int(task._target_geom[v])].reshape(3, 3)
+    _set_free(env, d, "cube", centre + rot @ np.array([half + 0.01, 0.0, 0.0]) + [0, 0, z - centre[2]])
+    assert not _success(env, d, v), "cube centre just beyond the success area"
+    _set_free(env, d, "cube", [centre[0], centre[1], z + 0.05])
+    assert not _success(env, d, v), "cube in the air over the target"
 
 
 def test_sweep_success_needs_all_dirt_in_the_named_pan(envs_by_task):

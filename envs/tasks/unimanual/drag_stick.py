@@ -17,7 +17,7 @@ frame) and the cube rests on the table. The cube on another target, or not all t
 Expert (10 keyframes; from the current poses, like RLBench's waypoints):
   0. above the stick's grasp point (`grasp_offset` from its centre, on the end nearer the arm's
      right), gripper open, top-down, fingers across the stick (lifted path);
-  1. straight down and close: weld;
+  1. straight down (TCP `grasp_depth` below the stick's axis) and close: weld;
   2. straight up by `hover`;
   3. at that height, over its place: across the line from the target through the cube, on the
      cube's far side (`gap` behind it); the hand's target follows from the stick's pose in the hand
@@ -30,18 +30,20 @@ Expert (10 keyframes; from the current poses, like RLBench's waypoints):
      from the cube to the target and moves at most `drag_step` along it (one long drag overshot by
      4-10 cm); hold still once the cube is within `settled` of the target's centre.
 
-Measured (MJX on CPU, 2026-12-18, success at any keyframe as in a rollout; seeds from three keys,
-80 episodes, 20 per variation): 80/80 with the 190 g cube. With a 62 g cube it tipped over ahead
-of the stick: 43/48; with that cube and `max_turn` 0.3, `drag_step` 0.12: 12/16; the 7-keyframe
-expert before this one (a lifted path for the placements, one re-placement): 9/16. Also measured
+Measured (MJX on CPU, 2026-12-18): benchmarks/task_success, 32 seeds per variation: see
+benchmarks/RESULTS.md. Found on its episodes (each fix measured on the failing seeds and two
+others, 8/8 after it): grasped with the TCP at the stick's axis, the fingertips' edges wedged over the
+capsule and a finger sank ~1 cm into it (now `grasp_depth` below the axis: at most 4.6 mm in 8
+episodes, < 1 mm in 7); the move to the placement at a hover of 0.15 m knocked the cube over (4 of 128
+episodes; the stick, 26 cm beyond the grasp at its far end, likely swung into it; now 0.22 m); a cube
+tipped onto a side face was aimed at as if upright (its extent along the line now counts all three
+axes).
+Before (2026-12-18, three seed sets, 20 per variation): 80/80 with this 190 g cube; with a 62 g cube
+it tipped over ahead of the stick: 43/48; with that cube and `max_turn` 0.3, `drag_step` 0.12: 12/16;
+a 7-keyframe expert with a lifted path for the placements and one re-placement: 9/16. Also measured
 worse with the light cube: grasping the stick at its centre (it then does not sag ~6 deg in the
 weld), pushing 1.5 cm above the table, thinner colliders with friction 0.5, one box on an invisible
-plane at the table's height (6-9/16). benchmarks/task_success has not been run on it yet.
-
-Still parked: in test_tasks_unimanual's expert test (4 episodes, one per variation) all 4 succeeded
-in 9 keyframes, but a closed finger sank 11.8 mm into the stick (the tests allow 10 mm; the broom's
-handle, radius 11 mm, passes). A 10 mm stick (axis kept at the cube's mid-height) cut the expert to
-26/32 on the third key's seeds. To try: a flat grip section on the stick.
+plane at the table's height (6-9/16). A 10 mm stick (axis at the cube's mid-height): 26/32.
 """
 from __future__ import annotations
 
@@ -88,10 +90,13 @@ class DragStick(base.Task):
         # expert
         "approach": 0.08,
         "grasp_offset": 0.11,          # grasp point from the stick's centre along it
+        "grasp_depth": 0.006,          # TCP this far below the stick's axis when grasping (at the axis, the
+                                       # fingertips' edges wedged over it and sank ~1 cm in)
         "clearance": 0.013,            # stick bottom above the table while dragging: its axis at the
                                        # cube's mid-height (lower, it wedged under the rounded colliders)
         "gap": 0.035,                  # stick surface behind the cube's back when placed
-        "hover": 0.15,                 # stick this far above its dragging height while turned
+        "hover": 0.22,                 # stick this far above its dragging height while turned (at 0.15
+                                       # the swinging stick knocked the cube in 4 of 128 episodes)
         "max_turn": 0.12,              # rad, the stick's turn per dragging keyframe
         "contact_range": 0.08,         # the cube kept this close to the stick's centre along it
         "touch_gap": 0.003,            # stick surface this far behind the cube after the approach
@@ -200,7 +205,7 @@ class DragStick(base.Task):
     grip_point = stick + side * c["grasp_offset"] * stick_x
     grasp_yaw = _arm_frame.closest_equivalent_yaw(stick_yaw, natural)
     down = base.top_down_quat(grasp_yaw)
-    grasp = grip_point.at[2].set(T + r)
+    grasp = grip_point.at[2].set(T + r - c["grasp_depth"])
     above = grasp + jnp.array([0.0, 0.0, c["approach"]])
 
     # The drag line: from the cube through the target.
@@ -210,7 +215,7 @@ class DragStick(base.Task):
     to_goal = goal - cube[:2]
     dist = jnp.linalg.norm(to_goal)
     u = to_goal / jnp.maximum(dist, 1e-6)
-    support = h * (jnp.abs(u @ cube_rot[:2, 0]) + jnp.abs(u @ cube_rot[:2, 1]))
+    support = h * jnp.sum(jnp.abs(u @ cube_rot[:2]))       # the cube's extent along u (any pose)
     behind = support + r                       # stick axis behind the cube's centre when touching
     stick_z = T + r + c["clearance"]
     # Placing: the stick across the line; of the two turns that do it, the one leaving the hand's
