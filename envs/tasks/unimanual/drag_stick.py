@@ -38,6 +38,10 @@ episodes, < 1 mm in 7); the move to the placement at a hover of 0.15 m knocked t
 episodes; the stick, 26 cm beyond the grasp at its far end, likely swung into it; now 0.22 m); a cube
 tipped onto a side face was aimed at as if upright (its extent along the line now counts all three
 axes).
+Left (87f5571's task_success: expert 127/128, discretised 126/128): in all three failures the cube
+came within 3.5-6 cm of the target, then (tipped over in one) moved away from it over the next
+keyframes and stalled 8-9 cm off: the re-aimed drags, turning at most `max_turn`, do not get behind
+it again. To try: lift and re-place the stick (keyframes 3-5) when the cube is no longer ahead of it.
 Before (2026-12-18, three seed sets, 20 per variation): 80/80 with this 190 g cube; with a 62 g cube
 it tipped over ahead of the stick: 43/48; with that cube and `max_turn` 0.3, `drag_step` 0.12: 12/16;
 a 7-keyframe expert with a lifted path for the placements and one re-placement: 9/16. Also measured
