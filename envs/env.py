@@ -201,10 +201,20 @@ class Env:
     t = jnp.broadcast_to(t, (2, 1)).astype(jnp.float32)
     return jnp.concatenate([info["gripper_open"][:, None], fingers, t], axis=-1)
 
+  def render_model(self, info: dict) -> mjx.Model:
+    """The model the cameras see: the scene's, with the episode's colours of the task's recoloured
+    geoms (task state "geom_rgba" [K, 4] for the geom ids `task.coloured_geoms`) where it has them."""
+    task_state = info["task"]
+    if not (isinstance(task_state, dict) and "geom_rgba" in task_state):
+      return self.mjx_model
+    m = self.mjx_model
+    return m.replace(geom_rgba=m.geom_rgba.at[jnp.asarray(self.task.coloured_geoms)].set(
+        task_state["geom_rgba"]))
+
   def _observe(self, d: mjx.Data, info: dict) -> dict[str, jax.Array]:
     obs = {"proprio": self.proprio(d, info)}
     if self.renderer is not None:
-      img = self.renderer(self.mjx_model, d)
+      img = self.renderer(self.render_model(info), d)
       cam = self.renderer.cam_ids
       obs.update(rgb=img["rgb"], depth=img["depth"], points=img["points"], valid=img["valid"],
                  segmentation=img["geom_id"], camera_pos=d.cam_xpos[cam],

@@ -1,5 +1,6 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
-sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick. (stack_blocks is
+sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
+(issue 10): close_jar. (stack_blocks is
 parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
 its expert is below the 95% bar; see the issue notes.)
 
@@ -36,7 +37,7 @@ from envs.tasks.unimanual import _arm_frame
 
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
-         "put_in_drawer", "drag_stick")
+         "put_in_drawer", "drag_stick", "close_jar")
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
 MAX_VARIATIONS = 6             # at most this many variations in a batch (spread over all of them)
@@ -178,6 +179,8 @@ def test_registered_with_reference_templates():
       f"put the item in the {d} drawer" for d in ("top", "middle", "bottom"))
   assert envs.instructions("drag_stick") == tuple(
       f"use the stick to drag the cube onto the {c} target" for c in ("red", "green", "blue", "yellow"))
+  jars = envs.instructions("close_jar")
+  assert len(jars) == 20 and jars[0] == "close the red jar" and "close the azure jar" in jars
 
 
 # -------------------------------------------------------------------------------------------------
@@ -267,6 +270,70 @@ def test_drag_stick_success_needs_the_cube_resting_on_the_named_target(envs_by_t
     assert not _success(env, d, v), "cube centre just beyond the success area"
     _set_free(env, d, "cube", [centre[0], centre[1], z + 0.05])
     assert not _success(env, d, v), "cube in the air over the target"
+
+
+def test_close_jar_success_needs_the_lid_seated_turned_and_released_on_the_named_jar(envs_by_task):
+  env = envs_by_task["close_jar"]
+  task = env.task
+  (_, jh), (_, lh) = task.config["jar_half"], task.config["lid_half"]
+  threshold = task.config["turn_threshold"]
+  for v in (0, 7, 19):
+    d = _initial(env, v, seed=v)
+    state0 = jax.tree.map(np.asarray, task.initialize(jax.random.key(v), jnp.asarray(d.qpos), jnp.int32(v))[1])
+    named = int(np.argmax(state0["colour"] == v))
+    assert not _success(env, d, v, task_state={**state0, "turned": jnp.float32(2.0)}), "lid on the table"
+    for jar in range(2):
+      top = d.xpos[int(task._jar[jar])].copy()
+      _set_free(env, d, "lid", [top[0], top[1], top[2] + 2 * jh + lh])
+      turned = {**state0, "turned": jnp.float32(threshold + 0.1)}
+      assert _success(env, d, v, task_state=turned) == (jar == named), f"variation {v}: lid on jar {jar}"
+    top = d.xpos[int(task._jar[named])].copy()
+    _set_free(env, d, "lid", [top[0], top[1], top[2] + 2 * jh + lh])
+    assert not _success(env, d, v, task_state={**state0, "turned": jnp.float32(threshold - 0.1)}), "not turned enough"
+    assert not _success(env, d, v, held=(task.bound.slot("lid"), -1), task_state=turned), "still held"
+    _set_free(env, d, "lid", [top[0] + 0.02, top[1], top[2] + 2 * jh + lh])
+    assert not _success(env, d, v, task_state=turned), "lid off the jar's axis"
+    _set_free(env, d, "lid", [top[0], top[1], top[2] + 2 * jh + lh + 0.02])
+    assert not _success(env, d, v, task_state=turned), "lid above the jar"
+
+
+def test_close_jar_counts_clockwise_turns_only_while_seated(envs_by_task):
+  env = envs_by_task["close_jar"]
+  task = env.task
+  (_, jh), (_, lh) = task.config["jar_half"], task.config["lid_half"]
+  d = _initial(env, 3, seed=3)
+  state = task.initialize(jax.random.key(3), jnp.asarray(d.qpos), jnp.int32(3))[1]
+  top = d.xpos[int(task._jar[int(np.argmax(np.asarray(state["colour"]) == 3))])].copy()
+  update = jax.jit(task.update)
+
+  def after(yaw, seated=True):
+    pos = [top[0], top[1], top[2] + 2 * jh + lh] if seated else [0.2, -0.15, T + lh]
+    _set_free(env, d, "lid", pos, [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    mujoco.mj_forward(env.mj_model, d)
+    return update(mjx.put_data(env.mj_model, d), {"task": state, "variation": jnp.int32(3)})
+
+  state = after(0.3)                       # seated: the turn starts counting from here
+  state = after(0.3 - 1.0)                 # clockwise by 1 rad
+  np.testing.assert_allclose(float(state["turned"]), 1.0, atol=1e-4)
+  state = after(0.3 - 0.5)                 # back by 0.5 rad
+  np.testing.assert_allclose(float(state["turned"]), 0.5, atol=1e-4)
+  state = after(0.3 - 3.0, seated=False)   # turned off the jar: not counted
+  np.testing.assert_allclose(float(state["turned"]), 0.5, atol=1e-4)
+
+
+def test_close_jar_renders_the_episode_colours():
+  env = envs.load("close_jar", camera={"height": 48, "width": 48})
+  s = jax.jit(jax.vmap(env.reset))(jax.vmap(jax.random.key)(jnp.arange(2)), jnp.asarray([0, 4], jnp.int32))
+  seg, rgb = np.asarray(s.obs["segmentation"]), np.asarray(s.obs["rgb"])
+  ids = np.asarray(env.task.coloured_geoms)
+  for b, colour in enumerate(((1, 0, 0), (0, 0, 1))):            # red, blue
+    named = int(np.argmax(np.asarray(s.info["task"]["colour"][b]) == (0, 4)[b]))
+    mask = seg[b] == ids[named]
+    assert mask.sum() > 10, "the named jar is in view"
+    mean = rgb[b][mask].mean(0)
+    assert np.all((mean > 60) == np.array(colour, bool)), f"episode {b}: named jar drawn {mean}"
+    other = rgb[b][seg[b] == ids[1 - named]].mean(0)
+    assert not np.allclose(other, mean, atol=20), "the other jar has another colour"
 
 
 def test_sweep_success_needs_all_dirt_in_the_named_pan(envs_by_task):
@@ -447,6 +514,14 @@ def _other_variation_done(env, state, other):
     return z < T + task.config["max_height"]
   if env.name == "turn_tap":
     return np.asarray(jax.vmap(task.angles)(d))[idx, other] >= task.config["turn_threshold"]
+  if env.name == "close_jar":
+    # The other colour is on a jar in some episodes (that jar closed); elsewhere the expert holds
+    # still (the lid stays on the table).
+    present = (np.asarray(state.info["task"]["colour"]) == other[:, None]).any(axis=-1)
+    info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
+    closed = np.asarray(jax.vmap(task.success)(d, info))
+    lid_z = np.asarray(d.xpos[:, task._lid, 2])
+    return np.where(present, closed, lid_z < T + task.config["lid_half"][1] + 0.005)
   # The other tasks: the other variation's own success condition holds.
   info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
   return np.asarray(jax.vmap(task.success)(d, info))
