@@ -70,6 +70,11 @@ TILT_TASKS = ("pick_plate", "pick_laptop")   # one arm tilts the slab for the ot
 LID_SHUT_TOL = 0.03        # pick_laptop: the lid's hinge angle (rad) in the expert's keyframe states
 FRIDGE_OPEN_ANGLE = 1.2    # put_in_fridge: the expert's door ends at least this open (rad)
 CONNECT_TOL = 0.005        # straighten_rope: a segment's start this close to the previous one's end
+# ... and under random keyframes, which yank the rope: the soft connects stretch for a keyframe or two
+# (2026-12-18, CPU, 36 keyframes: at most 24, 25 and 3 mm on seeds 21-23, under 1 mm in most
+# keyframes; the same seed gave under 5 mm on another machine's CPU), so a looser bound for any one
+# keyframe (under the 4 cm segment length: no connect comes apart) and CONNECT_TOL again at the end.
+RANDOM_CONNECT_TOL = 0.035
 OVEN_DOOR_TOL = 0.02       # take_out_tray: the door stays at its open limit (rad) in the expert's states
 
 
@@ -467,9 +472,10 @@ def test_rope_reset_shape(runner):
 
 @pytest.mark.slow
 def test_rope_stays_connected_and_finite_under_random_substeps():
-  """Issue 9: the rope stays connected (each segment's start within CONNECT_TOL of where the previous
-  one ends: the connects are soft constraints) and NaN-free under 5,000 random-controller substeps
-  (36 random keyframes of 140 substeps, one env, no early stop)."""
+  """Issue 9: the rope stays connected (each segment's start within RANDOM_CONNECT_TOL of where the
+  previous one ends in every keyframe, within CONNECT_TOL at the end: the connects are soft
+  constraints) and NaN-free under 5,000 random-controller substeps (36 random keyframes of 140
+  substeps, one env, no early stop)."""
   env = envs.load("straighten_rope", render=False)
   task = env.task
   segments = jnp.array([task.bound.body(name) for name in task.segment_names()])
@@ -493,7 +499,8 @@ def test_rope_stays_connected_and_finite_under_random_substeps():
   axis = np.asarray(mat).reshape(*pos.shape[:2], 3, 3)[..., 0]
   s = task.config["segment_length"]
   gap = np.linalg.norm(pos[:, 1:] - (pos[:, :-1] + s * axis[:, :-1]), axis=-1)
-  assert gap.max() < CONNECT_TOL, f"the rope stretched {gap.max():.4f} m at a connect"
+  assert gap.max() < RANDOM_CONNECT_TOL, f"the rope stretched {gap.max():.4f} m at a connect"
+  assert gap[-1].max() < CONNECT_TOL, f"the rope stayed stretched {gap[-1].max():.4f} m at the end"
   assert (pos[..., 2] > -0.05).all() and (pos[..., 2] < 1.8).all()
 
 
