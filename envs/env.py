@@ -204,12 +204,11 @@ class Env:
   def render_model(self, info: dict) -> mjx.Model:
     """The model the cameras see: the scene's, with the episode's colours of the task's recoloured
     geoms (task state "geom_rgba" [K, 4] for the geom ids `task.coloured_geoms`) where it has them."""
-    task_state = info["task"]
-    if not (isinstance(task_state, dict) and "geom_rgba" in task_state):
-      return self.mjx_model
     m = self.mjx_model
+    if "geom_rgba" not in info["task"]:
+      return m
     return m.replace(geom_rgba=m.geom_rgba.at[jnp.asarray(self.task.coloured_geoms)].set(
-        task_state["geom_rgba"]))
+        info["task"]["geom_rgba"]))
 
   def _observe(self, d: mjx.Data, info: dict) -> dict[str, jax.Array]:
     obs = {"proprio": self.proprio(d, info)}

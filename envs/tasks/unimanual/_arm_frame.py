@@ -96,6 +96,19 @@ def closest_equivalent_yaw(yaw, reference, period=jnp.pi):
   return reference + jnp.mod(yaw - reference + period / 2, period) - period / 2
 
 
+def yaw_of(rot):
+  """Yaw about world z of a frame's x axis (rot [3, 3], columns = axes)."""
+  return jnp.arctan2(rot[1, 0], rot[0, 0])
+
+
+def inside_areas(data, pos, area_geoms, half):
+  """bool [N]: `pos` (world xyz) lies within `half` of each area geom's centre, in the geom's own
+  x / y (flat square target areas on the table)."""
+  rot = data.geom_xmat[area_geoms].reshape(-1, 3, 3)
+  local = jnp.einsum("tji,tj->ti", rot, pos[None] - data.geom_xpos[area_geoms])[:, :2]
+  return jnp.all(jnp.abs(local) <= half, axis=-1)
+
+
 def rotz(angle):
   c, s = jnp.cos(angle), jnp.sin(angle)
   return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

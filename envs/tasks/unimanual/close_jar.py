@@ -174,7 +174,7 @@ class CloseJar(base.Task):
 
   def update(self, data, info):
     s = info["task"]
-    yaw = _yaw(data.xmat[self._lid].reshape(3, 3))
+    yaw = _arm_frame.yaw_of(data.xmat[self._lid].reshape(3, 3))
     now = self.seated(data, self.jar_of_colour(s, info["variation"])[0])
     delta = _arm_frame.wrap(yaw - s["last_yaw"])
     turned = s["turned"] + jnp.where(now & s["was_seated"], -delta, 0.0)    # clockwise positive
@@ -190,7 +190,7 @@ class CloseJar(base.Task):
     c = self.config
     (_, jh), (_, lh) = c["jar_half"], c["lid_half"]
     lid = data.xpos[self._lid]
-    lid_yaw = _yaw(data.xmat[self._lid].reshape(3, 3))
+    lid_yaw = _arm_frame.yaw_of(data.xmat[self._lid].reshape(3, 3))
     # The lid is square: four grasp yaws; the one nearest "natural + margin" leaves the clockwise
     # turn (joint 7 turns the other way, one to one) inside the wrist's range.
     reference = self.frame.yaw(_arm_frame.NATURAL_YAW) + c["wrist_margin"]
@@ -220,8 +220,3 @@ class CloseJar(base.Task):
     grip = jnp.where(present, grip, 1.0)
     return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
                                       jnp.full(2, grip), jnp.full(2, ignore))
-
-
-def _yaw(rot):
-  """Yaw of a frame's x axis (rot [3, 3], columns = axes) about world z."""
-  return jnp.arctan2(rot[1, 0], rot[0, 0])

@@ -186,9 +186,7 @@ class DragStick(base.Task):
     """bool [4]: the cube's centre within `success_half` of each target's centre, resting."""
     c = self.config
     pos = data.xpos[self._cube]
-    rot = data.geom_xmat[self._target_geom].reshape(-1, 3, 3)
-    local = jnp.einsum("tji,tj->ti", rot, pos[None] - data.geom_xpos[self._target_geom])[:, :2]
-    inside = jnp.all(jnp.abs(local) <= c["success_half"], axis=-1)
+    inside = _arm_frame.inside_areas(data, pos, self._target_geom, c["success_half"])
     resting = jnp.abs(pos[2] - (T + c["cube_half"])) < 0.01
     return inside & resting
 
@@ -228,7 +226,7 @@ class DragStick(base.Task):
     delta = _arm_frame.wrap(across - stick_yaw)
     tcp = data.site_xpos[self._tcp]
     tcp_rot = data.site_xmat[self._tcp].reshape(3, 3)
-    hand_yaw = jnp.arctan2(tcp_rot[1, 0], tcp_rot[0, 0])
+    hand_yaw = _arm_frame.yaw_of(tcp_rot)
     alt = _arm_frame.wrap(delta + jnp.pi)
     cost = lambda d: jnp.abs(_arm_frame.wrap(hand_yaw + d - natural))
     delta = jnp.where(cost(alt) < cost(delta), alt, delta)

@@ -135,9 +135,7 @@ class SlideBlock(base.Task):
     """bool [4]: the block's centre within `success_half` of each target's centre, resting."""
     c = self.config
     pos = data.xpos[self._block]
-    rot = data.geom_xmat[self._target_geom].reshape(-1, 3, 3)
-    local = jnp.einsum("tji,tj->ti", rot, pos[None] - data.geom_xpos[self._target_geom])[:, :2]
-    inside = jnp.all(jnp.abs(local) <= c["success_half"], axis=-1)
+    inside = _arm_frame.inside_areas(data, pos, self._target_geom, c["success_half"])
     resting = jnp.abs(pos[2] - (T + c["block_half_height"])) < 0.01
     return inside & resting
 
