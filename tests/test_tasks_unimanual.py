@@ -1,6 +1,6 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
-(issue 10): close_jar. (stack_blocks is
+(issue 10): close_jar, screw_bulb. (stack_blocks is
 parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
 its expert is below the 95% bar; see the issue notes.)
 
@@ -34,10 +34,12 @@ from envs import robot
 from envs import rollout
 from envs import scene as scene_lib
 from envs.tasks.unimanual import _arm_frame
+from envs.tasks.unimanual import screw_bulb
 
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
-         "put_in_drawer", "drag_stick", "close_jar")
+         "put_in_drawer", "drag_stick", "close_jar", "screw_bulb")
+SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
 MAX_VARIATIONS = 6             # at most this many variations in a batch (spread over all of them)
@@ -181,6 +183,8 @@ def test_registered_with_reference_templates():
       f"use the stick to drag the cube onto the {c} target" for c in ("red", "green", "blue", "yellow"))
   jars = envs.instructions("close_jar")
   assert len(jars) == 20 and jars[0] == "close the red jar" and "close the azure jar" in jars
+  bulbs = envs.instructions("screw_bulb")
+  assert len(bulbs) == 20 and bulbs[0] == "screw in the red light bulb" and "screw in the white light bulb" in bulbs
 
 
 # -------------------------------------------------------------------------------------------------
@@ -297,18 +301,30 @@ def test_close_jar_success_needs_the_lid_seated_turned_and_released_on_the_named
     assert not _success(env, d, v, task_state=turned), "lid above the jar"
 
 
-def test_close_jar_counts_clockwise_turns_only_while_seated(envs_by_task):
-  env = envs_by_task["close_jar"]
+def _screw_parts(env, d, variation, state):
+  """For the screwing tasks: (the body the instruction's colour names the object to turn, the world
+  position of that object's origin when seated on the seat it goes onto)."""
   task = env.task
-  (_, jh), (_, lh) = task.config["jar_half"], task.config["lid_half"]
+  named = int(np.argmax(np.asarray(state["colour"]) == variation))
+  if env.name == "close_jar":
+    (_, jh), (_, lh) = task.config["jar_half"], task.config["lid_half"]
+    return "lid", d.xpos[int(task._jar[named])] + [0.0, 0.0, 2 * jh + lh]
+  bh, sh = task.config["base_half"][1], task.config["socket_half"][1]
+  return screw_bulb.BULBS[named], d.xpos[int(task._lamp)] + [0.0, 0.0, 2 * sh + bh]
+
+
+@pytest.mark.parametrize("name", SCREWING)
+def test_screwing_counts_clockwise_turns_only_while_seated(name, envs_by_task):
+  env = envs_by_task[name]
+  task = env.task
   d = _initial(env, 3, seed=3)
   state = task.initialize(jax.random.key(3), jnp.asarray(d.qpos), jnp.int32(3))[1]
-  top = d.xpos[int(task._jar[int(np.argmax(np.asarray(state["colour"]) == 3))])].copy()
+  body, seat = _screw_parts(env, d, 3, state)
   update = jax.jit(task.update)
 
   def after(yaw, seated=True):
-    pos = [top[0], top[1], top[2] + 2 * jh + lh] if seated else [0.2, -0.15, T + lh]
-    _set_free(env, d, "lid", pos, [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    pos = seat if seated else seat + [0.0, -0.25, 0.0]
+    _set_free(env, d, body, pos, [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
     mujoco.mj_forward(env.mj_model, d)
     return update(mjx.put_data(env.mj_model, d), {"task": state, "variation": jnp.int32(3)})
 
@@ -317,23 +333,54 @@ def test_close_jar_counts_clockwise_turns_only_while_seated(envs_by_task):
   np.testing.assert_allclose(float(state["turned"]), 1.0, atol=1e-4)
   state = after(0.3 - 0.5)                 # back by 0.5 rad
   np.testing.assert_allclose(float(state["turned"]), 0.5, atol=1e-4)
-  state = after(0.3 - 3.0, seated=False)   # turned off the jar: not counted
+  state = after(0.3 - 3.0, seated=False)   # turned off the seat: not counted
   np.testing.assert_allclose(float(state["turned"]), 0.5, atol=1e-4)
 
 
-def test_close_jar_renders_the_episode_colours():
-  env = envs.load("close_jar", camera={"height": 48, "width": 48})
+@pytest.mark.parametrize("name", SCREWING)
+def test_screwing_renders_the_episode_colours(name):
+  """The object of the instruction's colour (jar, bulb) is drawn in it, the other in another."""
+  env = envs.load(name, camera={"height": 48, "width": 48})
   s = jax.jit(jax.vmap(env.reset))(jax.vmap(jax.random.key)(jnp.arange(2)), jnp.asarray([0, 4], jnp.int32))
   seg, rgb = np.asarray(s.obs["segmentation"]), np.asarray(s.obs["rgb"])
   ids = np.asarray(env.task.coloured_geoms)
   for b, colour in enumerate(((1, 0, 0), (0, 0, 1))):            # red, blue
     named = int(np.argmax(np.asarray(s.info["task"]["colour"][b]) == (0, 4)[b]))
     mask = seg[b] == ids[named]
-    assert mask.sum() > 10, "the named jar is in view"
+    assert mask.sum() > 10, "the named object is in view"
     mean = rgb[b][mask].mean(0)
-    assert np.all((mean > 60) == np.array(colour, bool)), f"episode {b}: named jar drawn {mean}"
+    assert np.all((mean > 60) == np.array(colour, bool)), f"episode {b}: named object drawn {mean}"
     other = rgb[b][seg[b] == ids[1 - named]].mean(0)
-    assert not np.allclose(other, mean, atol=20), "the other jar has another colour"
+    assert not np.allclose(other, mean, atol=20), "the other object has another colour"
+
+
+def test_screw_bulb_success_needs_the_named_bulb_seated_turned_and_released(envs_by_task):
+  env = envs_by_task["screw_bulb"]
+  task = env.task
+  threshold = task.config["turn_threshold"]
+  for v in (0, 7, 19):
+    d = _initial(env, v, seed=v)
+    state0 = jax.tree.map(np.asarray, task.initialize(jax.random.key(v), jnp.asarray(d.qpos), jnp.int32(v))[1])
+    named_body, seat = _screw_parts(env, d, v, state0)
+    turned = {**state0, "turned": jnp.float32(threshold + 0.1)}
+    assert not _success(env, d, v, task_state=turned), "both bulbs on their holders"
+    start = d.qpos.copy()
+    for bulb in screw_bulb.BULBS:
+      d.qpos[:] = start
+      _set_free(env, d, bulb, seat)
+      assert _success(env, d, v, task_state=turned) == (bulb == named_body), f"variation {v}: {bulb} in the socket"
+    d.qpos[:] = start
+    _set_free(env, d, named_body, seat)
+    assert not _success(env, d, v, task_state={**state0, "turned": jnp.float32(threshold - 0.1)}), "not turned enough"
+    slot = task.bound.slot(named_body)
+    assert not _success(env, d, v, held=(slot, -1), task_state=turned), "still held"
+    _set_free(env, d, named_body, seat + [0.02, 0.0, 0.0])
+    assert not _success(env, d, v, task_state=turned), "bulb off the socket's axis"
+    _set_free(env, d, named_body, seat + [0.0, 0.0, 0.02])
+    assert not _success(env, d, v, task_state=turned), "bulb above the socket"
+    tilted = [np.cos(0.15), np.sin(0.15), 0.0, 0.0]       # 0.3 rad about x
+    _set_free(env, d, named_body, seat, tilted)
+    assert not _success(env, d, v, task_state=turned), "bulb tilted in the socket"
 
 
 def test_sweep_success_needs_all_dirt_in_the_named_pan(envs_by_task):
@@ -522,6 +569,15 @@ def _other_variation_done(env, state, other):
     closed = np.asarray(jax.vmap(task.success)(d, info))
     lid_z = np.asarray(d.xpos[:, task._lid, 2])
     return np.where(present, closed, lid_z < T + task.config["lid_half"][1] + 0.005)
+  if env.name == "screw_bulb":
+    # As close_jar: where no bulb has the other colour the expert holds still (both bulbs stay on
+    # their holders).
+    present = (np.asarray(state.info["task"]["colour"]) == other[:, None]).any(axis=-1)
+    info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
+    screwed = np.asarray(jax.vmap(task.success)(d, info))
+    rest = T + 2 * task.config["holder_half"][1] + task.config["base_half"][1] + 0.005
+    bulbs_z = np.asarray(d.xpos[:, task._bulb, 2])
+    return np.where(present, screwed, (bulbs_z < rest).all(axis=-1))
   # The other tasks: the other variation's own success condition holds.
   info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
   return np.asarray(jax.vmap(task.success)(d, info))

@@ -1,10 +1,8 @@
 """`close_jar`: "close the {colour} jar" (RLBench close_jar). Unimanual.
 
-Colours per episode, as in RLBench's 20-colour tasks: the jar the instruction names is drawn in the
-variation's colour, the other in a random other one. The task lists the geoms it recolours
-(`coloured_geoms`) and puts their rgba into its task state ("geom_rgba"); `Env.render_model` draws
-them so (per env under vmap). MJX 3.17 has no box-cylinder collider, so jars and lid collide through
-boxes and are drawn as cylinders.
+Colours per episode, as in RLBench's 20-colour tasks (_colours): the jar the instruction names is
+drawn in the variation's colour, the other in a random other one. MJX 3.17 has no box-cylinder
+collider, so jars and lid collide through boxes and are drawn as cylinders.
 
 Scene: two jars (fixtures on placement joints, see _arm_frame: a box collider, `jar_half`, drawn as a
 cylinder) standing in a row on the far side of the table, and one lid (free, graspable: a flat box
@@ -19,22 +17,13 @@ at random.
 
 Success: the lid is seated on the named jar (the one of the instruction's colour: its centre within
 `centre_tol` of the jar's axis, its bottom within `seat_tol` of the jar's top, level), it has been
-turned clockwise (seen from above, the way a lid screws on) by at least `turn_threshold` rad while
-seated on that jar, and no gripper holds it.
-The turn is counted in the task state: after every keyframe, the change of the lid's yaw (wrapped;
-a keyframe turns it by less than pi) is added while the lid was seated on the named jar before and
-after the keyframe.
+turned clockwise by at least `turn_threshold` rad while seated on that jar (counted as in _screw),
+and no gripper holds it.
 
-Expert (6 keyframes):
-  0. above the lid (`approach`), gripper open, top-down, fingers across one pair of its faces, wrist
-     yaw of the four equivalent ones chosen so that the turn to come stays inside joint 7's range;
-  1. straight down (TCP at the lid's centre) and close: weld;
-  2. carry it (lifted path) to `hover` above its seat on the named jar;
-  3. straight down: the lid's bottom `press` below the jar's top (pressed on while turned);
-  4. turn the hand about the vertical through the lid's centre by -`turn_to` (clockwise);
-  5. open: released, the lid rests on the jar.
-For an instruction whose colour no jar has (the expert of another episode's instruction), it holds
-still.
+Expert: _screw's 6 keyframes, grasping the lid at its centre, top-down, fingers across one pair of
+its faces, at the one of the four equivalent wrist yaws that leaves the turn to come inside joint 7's
+range; it seats the lid on the named jar. For an instruction whose colour no jar has (the expert of
+another episode's instruction), it holds still.
 
 Measured (MJX on CPU, 2026-12-18, 8 episodes of 8 variations): success in 8/8 after keyframe 5,
 turned 1.47-1.50 rad, deepest overlap of two geoms 1.2 mm. benchmarks/task_success has not been run
@@ -44,25 +33,16 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
 from envs.tasks.unimanual import _arm_frame
+from envs.tasks.unimanual import _colours
+from envs.tasks.unimanual import _screw
 
 T = scene_lib.TABLE_HEIGHT
-# RLBench's 20 variation colours (names and RGB).
-PALETTE = (("red", (1.0, 0.0, 0.0)), ("maroon", (0.5, 0.0, 0.0)), ("lime", (0.0, 1.0, 0.0)),
-           ("green", (0.0, 0.5, 0.0)), ("blue", (0.0, 0.0, 1.0)), ("navy", (0.0, 0.0, 0.5)),
-           ("yellow", (1.0, 1.0, 0.0)), ("cyan", (0.0, 1.0, 1.0)), ("magenta", (1.0, 0.0, 1.0)),
-           ("silver", (0.75, 0.75, 0.75)), ("gray", (0.5, 0.5, 0.5)), ("orange", (1.0, 0.5, 0.0)),
-           ("olive", (0.5, 0.5, 0.0)), ("purple", (0.5, 0.0, 0.5)), ("teal", (0.0, 0.5, 0.5)),
-           ("azure", (0.0, 0.5, 1.0)), ("violet", (0.5, 0.0, 1.0)), ("rose", (1.0, 0.0, 0.5)),
-           ("black", (0.0, 0.0, 0.0)), ("white", (1.0, 1.0, 1.0)))
-COLOURS = tuple(name for name, _ in PALETTE)
-_RGBA = np.array([(*rgb, 1.0) for _, rgb in PALETTE], np.float32)
+COLOURS = _colours.COLOURS
 JARS = ("jar_a", "jar_b")
 
 
@@ -70,7 +50,7 @@ JARS = ("jar_a", "jar_b")
 class CloseJar(base.Task):
   name = "close_jar"
   kind = "unimanual"
-  num_expert_steps = 6
+  num_expert_steps = _screw.NUM_EXPERT_STEPS
 
   @classmethod
   def default_config(cls):
@@ -137,86 +117,54 @@ class CloseJar(base.Task):
   def initialize(self, rng, qpos, variation):
     c = self.config
     f = self.frame
-    k = jax.random.split(rng, 8)
-    named = jax.random.randint(k[0], (), 0, 2)              # which jar is the named one
-    other = (variation + jax.random.randint(k[1], (), 1, len(COLOURS))) % len(COLOURS)
-    colour = jnp.where(jnp.arange(2) == named, variation, other)
-    slots = jnp.asarray(c["slot_x"])[jax.random.permutation(k[2], 2)]
-    jitter = base.uniform(k[3], -c["jar_jitter"], c["jar_jitter"], (2, 2))
-    row = base.uniform(k[4], *c["jar_y"])
+    k = jax.random.split(rng, 7)
+    colour = _colours.named_and_other(k[0], variation)
+    slots = jnp.asarray(c["slot_x"])[jax.random.permutation(k[1], 2)]
+    jitter = base.uniform(k[2], -c["jar_jitter"], c["jar_jitter"], (2, 2))
+    row = base.uniform(k[3], *c["jar_y"])
     for i, adr in enumerate(self._jar_placement):
       xy = jnp.stack([slots[i], row]) + jitter[i]
       qpos = _arm_frame.set_placement(qpos, adr, f.xy(xy), _arm_frame.wrap(f.yaw(0.0)))
-    lid = jnp.array([base.uniform(k[5], *c["lid_x"]), base.uniform(k[6], *c["lid_y"])])
-    lid_yaw = f.yaw(base.uniform(k[7], *c["lid_yaw"]))
+    lid = jnp.array([base.uniform(k[4], *c["lid_x"]), base.uniform(k[5], *c["lid_y"])])
+    lid_yaw = f.yaw(base.uniform(k[6], *c["lid_yaw"]))
     qpos = qpos.at[self._lid_qpos:self._lid_qpos + 7].set(jnp.concatenate([
         f.xy(lid), jnp.array([T + c["lid_half"][1]]), base.yaw_quat(lid_yaw)]))
-    state = {"colour": colour, "geom_rgba": jnp.asarray(_RGBA)[colour],
-             "turned": jnp.zeros(()), "last_yaw": lid_yaw, "was_seated": jnp.zeros((), bool)}
+    state = {"colour": colour, "geom_rgba": jnp.asarray(_colours.RGBA)[colour],
+             **_screw.initial_turn_state(lid_yaw)}
     return qpos, state
 
-  @staticmethod
-  def jar_of_colour(task_state, colour) -> tuple[jax.Array, jax.Array]:
-    """(index of the jar of that colour, whether there is one)."""
-    match = task_state["colour"] == colour
-    return jnp.argmax(match), jnp.any(match)
+  def jar_top(self, data, jar_index):
+    return data.xpos[self._jar[jar_index]] + jnp.array([0.0, 0.0, 2 * self.config["jar_half"][1]])
 
   def seated(self, data, jar_index) -> jax.Array:
     """The lid sits on that jar (held or not)."""
     c = self.config
-    (_, jh), (_, lh) = c["jar_half"], c["lid_half"]
-    jar = data.xpos[self._jar[jar_index]]
-    lid = data.xpos[self._lid]
-    centred = jnp.linalg.norm(lid[:2] - jar[:2]) <= c["centre_tol"]
-    bottom = lid[2] - lh - (jar[2] + 2 * jh)
-    level = data.xmat[self._lid].reshape(3, 3)[2, 2] > 0.98
-    return centred & (jnp.abs(bottom) <= c["seat_tol"]) & level
+    return _screw.seated(data, self._lid, c["lid_half"][1], self.jar_top(data, jar_index),
+                         c["centre_tol"], c["seat_tol"])
+
+  def named_jar(self, info):
+    """(index of the jar of the instruction's colour, whether there is one)."""
+    return _colours.index_of_colour(info["task"]["colour"], info["variation"])
 
   def update(self, data, info):
-    s = info["task"]
-    yaw = _arm_frame.yaw_of(data.xmat[self._lid].reshape(3, 3))
-    now = self.seated(data, self.jar_of_colour(s, info["variation"])[0])
-    delta = _arm_frame.wrap(yaw - s["last_yaw"])
-    turned = s["turned"] + jnp.where(now & s["was_seated"], -delta, 0.0)    # clockwise positive
-    return {**s, "turned": turned, "last_yaw": yaw, "was_seated": now}
+    return _screw.count_turn(info["task"], data, self._lid, self.seated(data, self.named_jar(info)[0]))
 
   def success(self, data, info):
-    s = info["task"]
     held = jnp.any(info["held"] == self._lid_slot)
-    return self.seated(data, self.jar_of_colour(s, info["variation"])[0]) & (s["turned"] >= self.config["turn_threshold"]) & ~held
+    turned = info["task"]["turned"] >= self.config["turn_threshold"]
+    return self.seated(data, self.named_jar(info)[0]) & turned & ~held
 
   # ---------------------------------------------------------------------------------------------
   def expert_action(self, data, info, k):
     c = self.config
-    (_, jh), (_, lh) = c["jar_half"], c["lid_half"]
     lid = data.xpos[self._lid]
     lid_yaw = _arm_frame.yaw_of(data.xmat[self._lid].reshape(3, 3))
     # The lid is square: four grasp yaws; the one nearest "natural + margin" leaves the clockwise
     # turn (joint 7 turns the other way, one to one) inside the wrist's range.
     reference = self.frame.yaw(_arm_frame.NATURAL_YAW) + c["wrist_margin"]
     grasp_yaw = _arm_frame.closest_equivalent_yaw(lid_yaw, reference, jnp.pi / 2)
-    down = base.top_down_quat(grasp_yaw)
-    target, present = self.jar_of_colour(info["task"], info["variation"])
-    jar = data.xpos[self._jar[target]]
-    tcp = data.site_xpos[self._tcp]
-    tcp_rot = data.site_xmat[self._tcp].reshape(3, 3)
-    # Seat: the lid's centre over the jar's axis, its bottom `press` into the top; the hand's target
-    # follows from where the lid sits in the hand now.
-    seat = jnp.concatenate([jar[:2], jnp.array([jar[2] + 2 * jh + lh - c["press"]])])
-    carry = seat + jnp.array([0.0, 0.0, c["hover"]]) + (tcp - lid)
-    press = seat + (tcp - lid)
-    turn = _arm_frame.rotz(-c["turn_to"])
-    turned_pos = lid + turn @ (tcp - lid)
-    kk = jnp.clip(k, 0, self.num_expert_steps - 1)
-    pos = jnp.select([kk == 0, kk == 1, kk == 2, kk == 3, kk == 4],
-                     [lid + jnp.array([0.0, 0.0, c["approach"]]), lid, carry, press, turned_pos], tcp)
-    quat = jnp.select([kk <= 1, kk == 4], [down, robot.mat_to_quat(turn @ tcp_rot)],
-                      robot.mat_to_quat(tcp_rot))
-    grip = jnp.where((kk == 0) | (kk == 5), 1.0, 0.0)
-    ignore = jnp.where((kk == 0) | (kk == 2), 0.0, 1.0)
-    # No jar of the instruction's colour (an expert run on another episode's instruction): hold still.
-    pos = jnp.where(present, pos, tcp)
-    quat = jnp.where(present, quat, robot.mat_to_quat(tcp_rot))
-    grip = jnp.where(present, grip, 1.0)
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    target, present = self.named_jar(info)
+    return _screw.expert_action(
+        data, k, tcp_site=self._tcp, obj=lid, grasp=lid, grasp_yaw=grasp_yaw,
+        seat=self.jar_top(data, target), bottom=c["lid_half"][1], present=present,
+        approach=c["approach"], hover=c["hover"], press=c["press"], turn_to=c["turn_to"])
