@@ -1,6 +1,6 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
-(issue 10): close_jar, screw_bulb. (stack_blocks is
+(issue 10): close_jar, screw_bulb, place_wine. (stack_blocks is
 parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
 its expert is below the 95% bar; see the issue notes.)
 
@@ -38,7 +38,7 @@ from envs.tasks.unimanual import screw_bulb
 
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
-         "put_in_drawer", "drag_stick", "close_jar", "screw_bulb")
+         "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine")
 SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
@@ -185,6 +185,8 @@ def test_registered_with_reference_templates():
   assert len(jars) == 20 and jars[0] == "close the red jar" and "close the azure jar" in jars
   bulbs = envs.instructions("screw_bulb")
   assert len(bulbs) == 20 and bulbs[0] == "screw in the red light bulb" and "screw in the white light bulb" in bulbs
+  assert envs.instructions("place_wine") == tuple(
+      f"stack the wine bottle to the {s} of the rack" for s in ("left", "middle", "right"))
 
 
 # -------------------------------------------------------------------------------------------------
@@ -506,6 +508,41 @@ def test_put_in_drawer_success_needs_the_item_released_in_the_named_drawer(envs_
     assert not _success(env, d, v, held=(slot, -1)), "still held over the tray"
     _set_free(env, d, "item", pos + [0, 0, 0.1])
     assert not _success(env, d, v), "above the tray, not in it"
+
+
+def test_place_wine_success_needs_the_bottle_released_lying_in_the_named_slot(envs_by_task):
+  env = envs_by_task["place_wine"]
+  task = env.task
+  c = task.config
+  slot = task.bound.slot("bottle")
+
+  def yaw_quat(yaw):
+    return [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+
+  for v in range(3):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "the bottle starts on the table"
+    rack = task.bound.body("rack")
+    rot = d.xmat[rack].reshape(3, 3).copy()
+    points = [d.xpos[rack] + rot @ np.array([x, 0.0, c["slot_height"]]) for x in task.slot_x()]
+    along = np.arctan2(rot[1, 1], rot[0, 1])
+    for i, point in enumerate(points):
+      _set_free(env, d, "bottle", point, yaw_quat(along))
+      assert _success(env, d, v) == (i == v), f"variation {v}: bottle in slot {i}"
+    point = points[v]
+    _set_free(env, d, "bottle", point, yaw_quat(along + np.pi))
+    assert _success(env, d, v), "either way round (neck towards the arm)"
+    assert not _success(env, d, v, held=(slot, -1)), "still held"
+    _set_free(env, d, "bottle", point + rot @ np.array([c["centre_tol"] + 0.01, 0.0, 0.0]), yaw_quat(along))
+    assert not _success(env, d, v), "shifted sideways out of the slot"
+    _set_free(env, d, "bottle", point + rot @ np.array([0.0, c["along_tol"] + 0.02, 0.0]), yaw_quat(along))
+    assert not _success(env, d, v), "pushed along the slot, half out of it"
+    _set_free(env, d, "bottle", point + [0.0, 0.0, 0.05], yaw_quat(along))
+    assert not _success(env, d, v), "floating above the slot"
+    _set_free(env, d, "bottle", point, yaw_quat(along + 0.5))
+    assert not _success(env, d, v), "across the slot's axis"
+    _set_free(env, d, "bottle", point, [np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0])
+    assert not _success(env, d, v), "standing upright"
 
 
 # -------------------------------------------------------------------------------------------------
