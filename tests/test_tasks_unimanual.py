@@ -1,6 +1,6 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
-(issue 10): close_jar, screw_bulb, place_wine. (stack_blocks is
+(issue 10): close_jar, screw_bulb, place_wine, put_in_safe. (stack_blocks is
 parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
 its expert is below the 95% bar; see the issue notes.)
 
@@ -34,11 +34,12 @@ from envs import robot
 from envs import rollout
 from envs import scene as scene_lib
 from envs.tasks.unimanual import _arm_frame
+from envs.tasks.unimanual import put_in_safe
 from envs.tasks.unimanual import screw_bulb
 
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
-         "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine")
+         "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe")
 SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
@@ -187,6 +188,8 @@ def test_registered_with_reference_templates():
   assert len(bulbs) == 20 and bulbs[0] == "screw in the red light bulb" and "screw in the white light bulb" in bulbs
   assert envs.instructions("place_wine") == tuple(
       f"stack the wine bottle to the {s} of the rack" for s in ("left", "middle", "right"))
+  assert envs.instructions("put_in_safe") == tuple(
+      f"put the money away in the safe on the {s} shelf" for s in ("bottom", "middle", "top"))
 
 
 # -------------------------------------------------------------------------------------------------
@@ -543,6 +546,38 @@ def test_place_wine_success_needs_the_bottle_released_lying_in_the_named_slot(en
     assert not _success(env, d, v), "across the slot's axis"
     _set_free(env, d, "bottle", point, [np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0])
     assert not _success(env, d, v), "standing upright"
+
+
+def test_put_in_safe_success_needs_the_money_released_inside_the_named_shelf(envs_by_task):
+  env = envs_by_task["put_in_safe"]
+  task = env.task
+  mod = put_in_safe
+  mz = task.config["money_half"][2]
+  slot = task.bound.slot("money")
+  for v in range(3):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "the money starts on its stand"
+    safe = task.bound.body("safe")
+    rot, front = d.xmat[safe].reshape(3, 3).copy(), d.xpos[safe].copy()
+    yaw = np.arctan2(rot[1, 0], rot[0, 0])
+    quat = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+
+    def at(across, depth, level, lift=0.0):
+      return front + rot @ np.array([across, depth, mod.floor_z(level) + mz + lift])
+
+    for shelf in range(3):
+      _set_free(env, d, "money", at(0.0, 0.1, shelf), quat)
+      assert _success(env, d, v) == (shelf == v), f"variation {v}: money on shelf {shelf}"
+    _set_free(env, d, "money", at(0.0, 0.1, v), quat)
+    assert not _success(env, d, v, held=(slot, -1)), "still held"
+    _set_free(env, d, "money", at(0.0, task.config["inside_depth"] - 0.01, v), quat)
+    assert not _success(env, d, v), "sticking out of the shelf"
+    _set_free(env, d, "money", at(mod.INNER_HALF_WIDTH + 0.03, 0.1, v), quat)
+    assert not _success(env, d, v), "beside the safe"
+    _set_free(env, d, "money", at(0.0, -0.05, v), quat)
+    assert not _success(env, d, v), "in front of the safe"
+    _set_free(env, d, "money", at(0.0, 0.1, 3, lift=2 * mod.WALL), quat)
+    assert not _success(env, d, v), "on top of the safe"
 
 
 # -------------------------------------------------------------------------------------------------
