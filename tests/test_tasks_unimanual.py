@@ -1,6 +1,6 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
-(issue 10): close_jar, screw_bulb, place_wine, put_in_safe. (stack_blocks is
+(issue 10): close_jar, screw_bulb, place_wine, put_in_safe, insert_peg. (stack_blocks is
 parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
 its expert is below the 95% bar; see the issue notes.)
 
@@ -39,8 +39,10 @@ from envs.tasks.unimanual import screw_bulb
 
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
-         "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe")
+         "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe",
+         "insert_peg")
 SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
+COLOURED = ("close_jar", "screw_bulb", "insert_peg")   # objects in per-episode colours (see _colours)
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
 MAX_VARIATIONS = 6             # at most this many variations in a batch (spread over all of them)
@@ -190,6 +192,8 @@ def test_registered_with_reference_templates():
       f"stack the wine bottle to the {s} of the rack" for s in ("left", "middle", "right"))
   assert envs.instructions("put_in_safe") == tuple(
       f"put the money away in the safe on the {s} shelf" for s in ("bottom", "middle", "top"))
+  rings = envs.instructions("insert_peg")
+  assert len(rings) == 20 and rings[0] == "put the ring on the red spoke" and "put the ring on the teal spoke" in rings
 
 
 # -------------------------------------------------------------------------------------------------
@@ -342,9 +346,10 @@ def test_screwing_counts_clockwise_turns_only_while_seated(name, envs_by_task):
   np.testing.assert_allclose(float(state["turned"]), 0.5, atol=1e-4)
 
 
-@pytest.mark.parametrize("name", SCREWING)
-def test_screwing_renders_the_episode_colours(name):
-  """The object of the instruction's colour (jar, bulb) is drawn in it, the other in another."""
+@pytest.mark.parametrize("name", COLOURED)
+def test_renders_the_episode_colours_of_coloured_objects(name):
+  """The object of the instruction's colour (jar, bulb, spoke) is drawn in it, each other one in
+  another colour."""
   env = envs.load(name, camera={"height": 48, "width": 48})
   s = jax.jit(jax.vmap(env.reset))(jax.vmap(jax.random.key)(jnp.arange(2)), jnp.asarray([0, 4], jnp.int32))
   seg, rgb = np.asarray(s.obs["segmentation"]), np.asarray(s.obs["rgb"])
@@ -355,8 +360,11 @@ def test_screwing_renders_the_episode_colours(name):
     assert mask.sum() > 10, "the named object is in view"
     mean = rgb[b][mask].mean(0)
     assert np.all((mean > 60) == np.array(colour, bool)), f"episode {b}: named object drawn {mean}"
-    other = rgb[b][seg[b] == ids[1 - named]].mean(0)
-    assert not np.allclose(other, mean, atol=20), "the other object has another colour"
+    for other in range(len(ids)):
+      if other != named:
+        other_mask = seg[b] == ids[other]
+        assert other_mask.sum() > 3, f"object {other} is in view"   # (a spoke: 10 pixels at 48 x 48)
+        assert not np.allclose(rgb[b][other_mask].mean(0), mean, atol=20), f"object {other} has another colour"
 
 
 def test_screw_bulb_success_needs_the_named_bulb_seated_turned_and_released(envs_by_task):
@@ -386,6 +394,40 @@ def test_screw_bulb_success_needs_the_named_bulb_seated_turned_and_released(envs
     tilted = [np.cos(0.15), np.sin(0.15), 0.0, 0.0]       # 0.3 rad about x
     _set_free(env, d, named_body, seat, tilted)
     assert not _success(env, d, v, task_state=turned), "bulb tilted in the socket"
+
+
+def test_insert_peg_success_needs_the_ring_released_down_the_named_spoke(envs_by_task):
+  env = envs_by_task["insert_peg"]
+  task = env.task
+  c = task.config
+  bh, sh, ph = c["bar_half"][1], c["spoke_half"][1], c["plate_half"][2]
+  slot = task.bound.slot("ring")
+  for v in (0, 7, 19):
+    d = _initial(env, v, seed=v)
+    state0 = jax.tree.map(np.asarray, task.initialize(jax.random.key(v), jnp.asarray(d.qpos), jnp.int32(v))[1])
+    named = int(np.argmax(state0["colour"] == v))
+    assert not _success(env, d, v, task_state=state0), "the ring on the table"
+    plate_top = d.xpos[task._plate][2] + 2 * ph
+    axes = [d.geom_xpos[int(g)].copy() for g in task._spoke]
+    for spoke, axis in enumerate(axes):
+      _set_free(env, d, "ring", [axis[0], axis[1], plate_top + bh])
+      assert _success(env, d, v, task_state=state0) == (spoke == named), f"variation {v}: ring on spoke {spoke}"
+    axis = axes[named]
+    on_plate = np.array([axis[0], axis[1], plate_top + bh])
+    top = axis[2] + sh
+    _set_free(env, d, "ring", on_plate)
+    assert not _success(env, d, v, held=(slot, -1), task_state=state0), "still held"
+    _set_free(env, d, "ring", on_plate + [0.025, 0.025, 0.0])
+    assert _success(env, d, v, task_state=state0), "against the spoke in a corner of the hole"
+    _set_free(env, d, "ring", on_plate + [c["centre_tol"] + 0.005, 0.0, 0.0])
+    assert not _success(env, d, v, task_state=state0), "ring off the spoke's axis"
+    _set_free(env, d, "ring", [axis[0], axis[1], top - 0.01 + bh])
+    assert _success(env, d, v, task_state=state0), "part way down the spoke"
+    _set_free(env, d, "ring", [axis[0], axis[1], top + 0.01 + bh])
+    assert not _success(env, d, v, task_state=state0), "ring above the spoke's top"
+    tilted = [np.cos(0.2), np.sin(0.2), 0.0, 0.0]       # 0.4 rad about x
+    _set_free(env, d, "ring", on_plate + [0.0, 0.0, 0.02], tilted)
+    assert not _success(env, d, v, task_state=state0), "ring tilted on the spoke"
 
 
 def test_sweep_success_needs_all_dirt_in_the_named_pan(envs_by_task):
@@ -641,6 +683,14 @@ def _other_variation_done(env, state, other):
     closed = np.asarray(jax.vmap(task.success)(d, info))
     lid_z = np.asarray(d.xpos[:, task._lid, 2])
     return np.where(present, closed, lid_z < T + task.config["lid_half"][1] + 0.005)
+  if env.name == "insert_peg":
+    # As close_jar: where no spoke has the other colour the expert holds still (the ring stays on
+    # the table).
+    present = (np.asarray(state.info["task"]["colour"]) == other[:, None]).any(axis=-1)
+    info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
+    threaded = np.asarray(jax.vmap(task.success)(d, info))
+    ring_z = np.asarray(d.xpos[:, task._ring, 2])
+    return np.where(present, threaded, ring_z < T + task.config["bar_half"][1] + 0.005)
   if env.name == "screw_bulb":
     # As close_jar: where no bulb has the other colour the expert holds still (both bulbs stay on
     # their holders).

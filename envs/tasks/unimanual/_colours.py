@@ -1,4 +1,4 @@
-"""RLBench's 20 variation colours, shared by the 20-colour unimanual tasks (close_jar, screw_bulb, ...).
+"""RLBench's 20 variation colours, shared by the 20-colour unimanual tasks (close_jar, screw_bulb, insert_peg, ...).
 
 A task that colours objects per episode lists the geoms it recolours (`coloured_geoms`) and puts their
 rgba into its task state ("geom_rgba"); `Env.render_model` draws them so (per env under vmap).
