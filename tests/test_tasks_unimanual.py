@@ -1,6 +1,6 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
-(issue 10): close_jar, screw_bulb, place_wine, put_in_safe, insert_peg. (stack_blocks is
+(issue 10): close_jar, screw_bulb, place_wine, put_in_safe, insert_peg, stack_cups. (stack_blocks is
 parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
 its expert is below the 95% bar; see the issue notes.)
 
@@ -40,9 +40,9 @@ from envs.tasks.unimanual import screw_bulb
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
          "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe",
-         "insert_peg")
+         "insert_peg", "stack_cups")
 SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
-COLOURED = ("close_jar", "screw_bulb", "insert_peg")   # objects in per-episode colours (see _colours)
+COLOURED = (*SCREWING, "insert_peg", "stack_cups")   # objects in per-episode colours (see _colours)
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
 MAX_VARIATIONS = 6             # at most this many variations in a batch (spread over all of them)
@@ -157,8 +157,9 @@ def check_plausible(env, trace, final_state):
         f"a task body left the table: {pos}")
   assert worst > -PENETRATION_TOL, f"geoms {where} overlap by {-worst:.4f} m"
   fixture = _fixture_qpos(m)
-  shove = np.abs(trace[:, :, fixture] - trace[:1, :, fixture]).max()
-  assert shove < FIXTURE_TOL, f"a fixture was shoved by {shove:.4f} (m or rad)"
+  if fixture:                  # (stack_cups has none)
+    shove = np.abs(trace[:, :, fixture] - trace[:1, :, fixture]).max()
+    assert shove < FIXTURE_TOL, f"a fixture was shoved by {shove:.4f} (m or rad)"
   speed = np.abs(np.asarray(final_state.data.qvel)).max()
   assert speed < 20.0, f"something moves at {speed:.1f} (m|rad)/s at the end"
 
@@ -194,6 +195,9 @@ def test_registered_with_reference_templates():
       f"put the money away in the safe on the {s} shelf" for s in ("bottom", "middle", "top"))
   rings = envs.instructions("insert_peg")
   assert len(rings) == 20 and rings[0] == "put the ring on the red spoke" and "put the ring on the teal spoke" in rings
+  cups = envs.instructions("stack_cups")
+  assert len(cups) == 20 and cups[0] == "stack the other cups on top of the red cup"
+  assert "stack the other cups on top of the teal cup" in cups
 
 
 # -------------------------------------------------------------------------------------------------
@@ -347,24 +351,25 @@ def test_screwing_counts_clockwise_turns_only_while_seated(name, envs_by_task):
 
 
 @pytest.mark.parametrize("name", COLOURED)
-def test_renders_the_episode_colours_of_coloured_objects(name):
-  """The object of the instruction's colour (jar, bulb, spoke) is drawn in it, each other one in
+def test_coloured_task_renders_the_episode_colours(name):
+  """The object of the instruction's colour (jar, bulb, spoke, cup) is drawn in it, each other one in
   another colour."""
   env = envs.load(name, camera={"height": 48, "width": 48})
   s = jax.jit(jax.vmap(env.reset))(jax.vmap(jax.random.key)(jnp.arange(2)), jnp.asarray([0, 4], jnp.int32))
   seg, rgb = np.asarray(s.obs["segmentation"]), np.asarray(s.obs["rgb"])
-  ids = np.asarray(env.task.coloured_geoms)
+  count = np.asarray(s.info["task"]["colour"]).shape[-1]
+  ids = np.asarray(env.task.coloured_geoms).reshape(count, -1)     # each object's geoms
   for b, colour in enumerate(((1, 0, 0), (0, 0, 1))):            # red, blue
     named = int(np.argmax(np.asarray(s.info["task"]["colour"][b]) == (0, 4)[b]))
-    mask = seg[b] == ids[named]
+    mask = np.isin(seg[b], ids[named])
     assert mask.sum() > 10, "the named object is in view"
     mean = rgb[b][mask].mean(0)
     assert np.all((mean > 60) == np.array(colour, bool)), f"episode {b}: named object drawn {mean}"
-    for other in range(len(ids)):
-      if other != named:
-        other_mask = seg[b] == ids[other]
-        assert other_mask.sum() > 3, f"object {other} is in view"   # (a spoke: 10 pixels at 48 x 48)
-        assert not np.allclose(rgb[b][other_mask].mean(0), mean, atol=20), f"object {other} has another colour"
+    for other in set(range(count)) - {named}:
+      other_mask = np.isin(seg[b], ids[other])
+      assert other_mask.sum() > 3, f"episode {b}: object {other} is in view"   # (a spoke: 10 pixels at 48 x 48)
+      drawn = rgb[b][other_mask].mean(0)
+      assert not np.allclose(drawn, mean, atol=20), f"episode {b}: object {other} has another colour"
 
 
 def test_screw_bulb_success_needs_the_named_bulb_seated_turned_and_released(envs_by_task):
@@ -428,6 +433,51 @@ def test_insert_peg_success_needs_the_ring_released_down_the_named_spoke(envs_by
     tilted = [np.cos(0.2), np.sin(0.2), 0.0, 0.0]       # 0.4 rad about x
     _set_free(env, d, "ring", on_plate + [0.0, 0.0, 0.02], tilted)
     assert not _success(env, d, v, task_state=state0), "ring tilted on the spoke"
+
+
+def test_stack_cups_success_needs_both_other_cups_released_on_the_named_cup(envs_by_task):
+  env = envs_by_task["stack_cups"]
+  task = env.task
+  rise = task.rise
+  from envs.tasks.unimanual import stack_cups as mod
+  for v in (0, 7, 19):
+    d = _initial(env, v, seed=v)
+    state0 = jax.tree.map(np.asarray, task.initialize(jax.random.key(v), jnp.asarray(d.qpos), jnp.int32(v))[1])
+    named = int(np.argmax(state0["colour"] == v))
+    first, second = [mod.CUPS[i] for i in range(3) if i != named]
+    start = d.qpos.copy()
+    pose = {cup: d.qpos[task.bound.free_qpos(cup):][:7].copy() for cup in mod.CUPS}
+
+    def stack(bottom, *upper, tilt=None):
+      d.qpos[:] = start
+      for level, cup in enumerate(upper, 1):
+        quat = pose[bottom][3:] if tilt is None or level < len(upper) else tilt
+        _set_free(env, d, cup, pose[bottom][:3] + [0.0, 0.0, level * rise], quat)
+
+    def ok(**kw):
+      return _success(env, d, v, task_state=state0, **kw)
+
+    assert not ok(), "all three cups on the table"
+    stack(mod.CUPS[named], first, second)
+    assert ok(), f"variation {v}: both other cups stacked on the named one"
+    assert not ok(held=(task.bound.slot(second), -1)), "the top cup still held"
+    assert not ok(held=(-1, task.bound.slot(first))), "a cup held by the other gripper"
+    stack(mod.CUPS[named], first)
+    assert not ok(), "only one other cup on the named one"
+    stack(mod.CUPS[named], second)
+    assert not ok(), "only the other one"
+    stack(first, mod.CUPS[named], second)
+    assert not ok(), "stacked on a wrong cup (the named one in the stack)"
+    stack(first, second)
+    assert not ok(), "the other two stacked on each other, the named cup alone"
+    stack(mod.CUPS[named], first, second, tilt=[np.cos(0.3), np.sin(0.3), 0.0, 0.0])
+    assert not ok(), "the top cup tipped over (0.6 rad)"
+    stack(mod.CUPS[named], first, second)
+    _set_free(env, d, second, pose[mod.CUPS[named]][:3] + [task.config["centre_tol"] + 0.005, 0.0, 2 * rise])
+    assert not ok(), "the top cup off the named cup's axis"
+    stack(mod.CUPS[named], first, second)
+    _set_free(env, d, mod.CUPS[named], pose[mod.CUPS[named]][:3], [np.cos(0.3), 0.0, np.sin(0.3), 0.0])
+    assert not ok(), "the named cup tipped over"
 
 
 def test_sweep_success_needs_all_dirt_in_the_named_pan(envs_by_task):
@@ -700,6 +750,15 @@ def _other_variation_done(env, state, other):
     rest = T + 2 * task.config["holder_half"][1] + task.config["base_half"][1] + 0.005
     bulbs_z = np.asarray(d.xpos[:, task._bulb, 2])
     return np.where(present, screwed, (bulbs_z < rest).all(axis=-1))
+  if env.name == "stack_cups":
+    # As close_jar: where no cup has the other colour the expert holds still (all three cups stay
+    # upright on the table).
+    present = (np.asarray(state.info["task"]["colour"]) == other[:, None]).any(axis=-1)
+    info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
+    stacked = np.asarray(jax.vmap(task.success)(d, info))
+    cups_z = np.asarray(d.xpos[:, task._cup, 2])
+    upright = np.asarray(d.xmat[:, task._cup, 2, 2]) > 0.99
+    return np.where(present, stacked, ((cups_z < T + 0.005) & upright).all(axis=-1))
   # The other tasks: the other variation's own success condition holds.
   info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
   return np.asarray(jax.vmap(task.success)(d, info))
