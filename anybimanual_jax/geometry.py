@@ -25,7 +25,6 @@ ints. Bad static arguments raise ``ValueError`` naming the argument.
 from __future__ import annotations
 
 import math
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp

@@ -23,7 +23,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
-import numpy as np
 
 from anybimanual_jax import geometry
 from envs import cameras

@@ -16,7 +16,6 @@ import os
 import time
 
 import jax.numpy as jnp
-import numpy as np
 import tqdm
 
 import envs

@@ -3,7 +3,6 @@
 Most tests use a synthetic dataset in the on-disk demo format (cameras 2 m above the table looking
 straight down, so every pixel's world point is known in closed form); one slow test checks real demos.
 """
-import dataclasses
 import math
 from types import SimpleNamespace
 
@@ -14,7 +13,6 @@ import pytest
 
 from anybimanual_jax import geometry
 from anybimanual_jax import language
-from anybimanual_jax.models import config as config_lib
 from anybimanual_jax.training import augment
 from anybimanual_jax.training import data
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import envs
-from anybimanual_jax import evaluation, geometry
+from anybimanual_jax import evaluation
 from anybimanual_jax.models import config as model_config
 from anybimanual_jax.models import peract2
 from envs.tasks import base as task_base

@@ -333,7 +333,7 @@ def test_cli_trains(tiny_demo_root, tiny_demos, trained, demo_buffer, tmp_path, 
     lang = tmp_path / "lang"
     fake_cache(_instructions(tiny_demos)).save(language.cache_path(lang, "minilm"))
     out = str(tmp_path / "run")
-    result = train_cli.main([
+    train_cli.main([
         "--config", P2_CONFIG + ":tiny", "--data", tiny_demo_root, "--lang", str(lang), "--out", out,
         "--tasks", ",".join(conftest.TINY_DEMO_TASKS), "--eval", "--config.train.num_steps=20",
         *("--config." + o for o in P2_OVERRIDES if not o.startswith("data.tasks"))])

@@ -40,7 +40,7 @@ Losses (float32; batch-averaged, whereas the official code sums over the batch):
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Sequence
+from typing import NamedTuple, Sequence
 
 import flax.linen as nn
 import jax

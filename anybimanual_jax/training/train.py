@@ -41,7 +41,6 @@ raw[1]['skill_loss'], 'voxel': raw[1]['voxel_loss']})`.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os

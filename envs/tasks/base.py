@@ -22,6 +22,10 @@ from envs import scene as scene_lib
 REGISTRY: dict[str, type["Task"]] = {}
 KINDS = ("bimanual", "unimanual", "debug")
 
+# MJCF rgba of the named colours of the tasks with a few colours (targets, buttons, items, blocks).
+NAMED_RGBA = {"red": "0.85 0.15 0.15 1", "green": "0.2 0.7 0.25 1", "blue": "0.2 0.35 0.85 1",
+              "yellow": "0.92 0.8 0.15 1", "purple": "0.6 0.3 0.8 1", "orange": "0.95 0.5 0.1 1"}
+
 
 def register(cls: type["Task"]) -> type["Task"]:
   """Class decorator adding a task to the registry under `cls.name`."""

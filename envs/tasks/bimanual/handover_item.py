@@ -41,8 +41,6 @@ from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
 
-_RGBA = {"red": "0.85 0.15 0.15 1", "green": "0.2 0.7 0.25 1", "blue": "0.2 0.35 0.85 1",
-         "yellow": "0.92 0.8 0.15 1", "purple": "0.6 0.3 0.8 1", "orange": "0.95 0.5 0.1 1"}
 
 
 def _wrap(angle):
@@ -108,7 +106,7 @@ class HandoverItem(base.Task):
     bodies = "\n".join(
         f'<body name="{n}" pos="{0.1 * i} -0.2 {scene_lib.TABLE_HEIGHT + hz}"><freejoint/>'
         f'<geom name="{n}_geom" class="object" {shape} {collide} '
-        f'density="{cfg["density"]}" rgba="{_RGBA[c]}"/>'
+        f'density="{cfg["density"]}" rgba="{base.NAMED_RGBA[c]}"/>'
         f'</body>' for i, (n, c) in enumerate(zip(self.item_names(), self.colours)))
     return scene_lib.TaskAssets(worldbody=bodies, graspable=self.item_names())
 

@@ -42,8 +42,6 @@ from envs import scene as scene_lib
 from envs.tasks import base
 
 COLOURS = ("red", "green", "blue", "yellow")
-_RGBA = {"red": "0.85 0.15 0.15 1", "green": "0.2 0.7 0.25 1", "blue": "0.2 0.35 0.85 1",
-         "yellow": "0.92 0.8 0.15 1"}
 PAIRS = tuple(itertools.combinations(range(len(COLOURS)), 2))[:5]   # (r,g) (r,b) (r,y) (g,b) (g,y)
 
 # Geometry (metres, heights above the table top). A button: a square base plate, a collar (four walls)
@@ -112,7 +110,7 @@ class PressButtons(base.Task):
           f'<joint name="button_{c}_press" type="slide" axis="0 0 1" range="{-cfg["travel"]} 0" '
           f'stiffness="{cfg["spring_stiffness"]}" springref="{cfg["travel"] / 2}" damping="3"/>'
           f'<geom name="button_{c}_cap_geom" class="furniture" type="box" '
-          f'size="{cfg["cap_half"]} {cfg["cap_half"]} {_CAP_HALF_Z}" rgba="{_RGBA[c]}"/>'
+          f'size="{cfg["cap_half"]} {cfg["cap_half"]} {_CAP_HALF_Z}" rgba="{base.NAMED_RGBA[c]}"/>'
           f'</body></body>')
     return scene_lib.TaskAssets(worldbody="\n".join(bodies))
 

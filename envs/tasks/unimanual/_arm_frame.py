@@ -24,7 +24,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs import controller as controller_lib
 from envs import robot
+from envs.tasks import base
 
 # Top-down yaw (layout frame, see base.top_down_quat) at which the right arm's wrist sits mid-range
 # near the middle of the table (joint 7 ~ 0.8 rad); the yaw changes joint 7 one to one (opposite sign).
@@ -124,6 +126,21 @@ def frame_quat(approach, finger):
   return robot.mat_to_quat(jnp.stack([x, y, z], axis=1))
 
 
+def arm_action(pos, quat, gripper_open, ignore_collisions):
+  """A unimanual expert's keyframe as an env action: the same one for both arms (the env keeps the
+  other arm parked)."""
+  return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
+                                    jnp.full(2, gripper_open), jnp.full(2, ignore_collisions))
+
+
+def hold_still_unless(present, pos, quat, gripper_open, tcp_pos, tcp_quat):
+  """(pos, quat, gripper_open) of a keyframe, or, where `present` is False (the instruction names an
+  object this episode lacks: the expert of another episode's instruction), the hand's current pose
+  with the gripper open."""
+  return (jnp.where(present, pos, tcp_pos), jnp.where(present, quat, tcp_quat),
+          jnp.where(present, gripper_open, 1.0))
+
+
 def placement_joints(name: str, damping: float = 3000.0) -> str:
   """MJCF of the x/y slide and yaw hinge joints of a fixture body named `name`."""
   return (f'<joint name="{name}_x" type="slide" axis="1 0 0" damping="{damping:g}" armature="1"/>'
@@ -138,3 +155,20 @@ def placement_qpos(bound, name: str) -> tuple[int, int, int]:
 def set_placement(qpos, adr, xy, yaw):
   """Writes a fixture's world xy and yaw into qpos (the body's XML position is the origin)."""
   return qpos.at[adr[0]].set(xy[0]).at[adr[1]].set(xy[1]).at[adr[2]].set(yaw)
+
+
+def place_facing_fixture(qpos, frame, adr, keys, config):
+  """Places a fixture that faces the arm (put_in_drawer's chest, put_in_safe's safe; its frame's -y
+  is its outward normal) with placement joints `adr`: front centre uniform in config "front_x" x
+  "front_y" (layout frame), facing direction config "facing" +- "yaw_jitter". keys: 3 PRNG keys.
+  Returns (qpos, front xy, yaw of the fixture frame), both in the layout frame."""
+  front = jnp.array([base.uniform(keys[0], *config["front_x"]), base.uniform(keys[1], *config["front_y"])])
+  facing = config["facing"] + base.uniform(keys[2], -config["yaw_jitter"], config["yaw_jitter"])
+  yaw = facing + jnp.pi / 2
+  return set_placement(qpos, adr, frame.xy(front), wrap(frame.yaw(yaw))), front, yaw
+
+
+def in_front_of(front, yaw, across, out):
+  """Layout xy `across` along a facing fixture's front and `out` in front of it (see
+  place_facing_fixture)."""
+  return front + rotz(yaw)[:2, :2] @ jnp.array([across, -out])

@@ -19,12 +19,24 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs.tasks import base
 from envs.tasks.unimanual import _arm_frame
 
 NUM_EXPERT_STEPS = 6
+
+# Config keys of every screwing task: the seated and turned checks, and the expert's.
+DEFAULTS = {
+    "centre_tol": 0.012,
+    "seat_tol": 0.006,
+    "turn_threshold": 1.2,         # rad, clockwise while seated
+    # expert
+    "approach": 0.08,
+    "hover": 0.04,
+    "press": 0.002,
+    "turn_to": 1.5,
+    "wrist_margin": 0.75,          # grasp yaw this far counter-clockwise of the natural one
+}
 
 
 def seated(data, body, bottom, seat, centre_tol, seat_tol):
@@ -71,9 +83,6 @@ def expert_action(data, k, *, tcp_site, obj, grasp, grasp_yaw, seat, bottom, pre
                     hold)
   grip = jnp.where((kk == 0) | (kk == 5), 1.0, 0.0)
   ignore = jnp.where((kk == 0) | (kk == 2), 0.0, 1.0)
-  pos = jnp.where(present, pos, tcp)
-  quat = jnp.where(present, quat, hold)
-  grip = jnp.where(present, grip, 1.0)
-  return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                    jnp.full(2, grip), jnp.full(2, ignore))
+  pos, quat, grip = _arm_frame.hold_still_unless(present, pos, quat, grip, tcp, hold)
+  return _arm_frame.arm_action(pos, quat, grip, ignore)
 

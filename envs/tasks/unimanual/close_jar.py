@@ -64,15 +64,7 @@ class CloseJar(base.Task):
         "lid_x": (0.14, 0.26),
         "lid_y": (-0.2, -0.14),
         "lid_yaw": (-0.6, 0.6),
-        "centre_tol": 0.012,
-        "seat_tol": 0.006,
-        "turn_threshold": 1.2,         # rad, clockwise while seated
-        # expert
-        "approach": 0.08,
-        "hover": 0.04,
-        "press": 0.002,
-        "turn_to": 1.5,
-        "wrist_margin": 0.75,          # grasp yaw this far counter-clockwise of the natural one
+        **_screw.DEFAULTS,
     }
 
   def instructions(self):

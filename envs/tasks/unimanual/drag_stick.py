@@ -54,7 +54,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -62,8 +61,6 @@ from envs.tasks.unimanual import _arm_frame
 
 T = scene_lib.TABLE_HEIGHT
 COLOURS = ("red", "green", "blue", "yellow")
-_RGBA = {"red": "0.85 0.15 0.15 1", "green": "0.2 0.7 0.25 1", "blue": "0.2 0.35 0.85 1",
-         "yellow": "0.92 0.8 0.15 1"}
 
 
 @base.register
@@ -124,7 +121,7 @@ class DragStick(base.Task):
     <body name="target_{col}" pos="0 0 {T + 0.0005}">
       {_arm_frame.placement_joints(f"target_{col}", damping=10.0)}
       <geom name="target_{col}_geom" class="visual" type="box" size="{th:g} {th:g} 0.0005" mass="0.1"
-            rgba="{_RGBA[col]}"/>
+            rgba="{base.NAMED_RGBA[col]}"/>
     </body>""" for col in COLOURS)
     # Drawn as a box; collides through four vertical capsules in its corners whose envelope is the
     # box (box-capsule contacts with the table stay calm when the cube is pushed; box-box ones in MJX
@@ -259,5 +256,4 @@ class DragStick(base.Task):
     ignore = jnp.where(kk == 0, 0.0, 1.0)
     hold = (kk >= 5) & (dist < c["settled"])
     pos = jnp.where(hold, tcp, pos)
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, grip, ignore)

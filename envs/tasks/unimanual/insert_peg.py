@@ -50,7 +50,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -214,8 +213,5 @@ class InsertPeg(base.Task):
     quat = jnp.select([kk <= 1, kk <= 3], [base.top_down_quat(grasp_yaw), carried], hold)
     grip = jnp.where((kk == 0) | (kk == 4), 1.0, 0.0)
     ignore = jnp.where((kk == 0) | (kk == 2), 0.0, 1.0)
-    pos = jnp.where(present, pos, tcp)
-    quat = jnp.where(present, quat, hold)
-    grip = jnp.where(present, grip, 1.0)
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    pos, quat, grip = _arm_frame.hold_still_unless(present, pos, quat, grip, tcp, hold)
+    return _arm_frame.arm_action(pos, quat, grip, ignore)

@@ -28,7 +28,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -170,5 +169,4 @@ class MeatOffGrill(base.Task):
     quat = jnp.where(k <= 1, down, tcp_quat)
     grip = jnp.where((k == 0) | (k >= 3), 1.0, 0.0)
     ignore = jnp.where((k == 0) | (k == 2), 0.0, 1.0)
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, grip, ignore)

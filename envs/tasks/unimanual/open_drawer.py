@@ -28,7 +28,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -134,5 +133,4 @@ class OpenDrawer(base.Task):
     pos = targets[jnp.clip(k, 0, 2)]
     quat = jnp.where(k >= 2, tcp_quat, quat)
     grip = jnp.where(k == 0, 1.0, 0.0)
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.ones(2))
+    return _arm_frame.arm_action(pos, quat, grip, 1.0)

@@ -36,7 +36,6 @@ import itertools
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -44,7 +43,6 @@ from envs.tasks.unimanual import _arm_frame
 
 T = scene_lib.TABLE_HEIGHT
 COLOURS = ("red", "green", "blue")
-_RGBA = {"red": "0.85 0.15 0.15 1", "green": "0.2 0.7 0.25 1", "blue": "0.2 0.35 0.85 1"}
 SEQUENCES = tuple(s for n in (1, 2, 3) for s in itertools.permutations(range(len(COLOURS)), n))
 MAX_SEQUENCE = 3
 
@@ -121,7 +119,7 @@ class PushButtons(base.Task):
         <joint name="button_{col}_press" type="slide" axis="0 0 1" range="{-c['travel']:g} 0"
                stiffness="{c['spring_stiffness']:g}" springref="{c['travel'] / 2:g}" damping="3"/>
         <geom name="button_{col}_cap_geom" class="furniture" type="box"
-              size="{c['cap_half']:g} {c['cap_half']:g} {_CAP_HALF_Z:g}" mass="0.02" rgba="{_RGBA[col]}"/>
+              size="{c['cap_half']:g} {c['cap_half']:g} {_CAP_HALF_Z:g}" mass="0.02" rgba="{base.NAMED_RGBA[col]}"/>
       </body>
     </body>""")
     return scene_lib.TaskAssets(worldbody="".join(bodies))
@@ -191,5 +189,4 @@ class PushButtons(base.Task):
     tcp = data.site_xpos[self._tcp]
     pos = jnp.where(done, tcp.at[2].set(cap_top + c["approach"]), pos)
     ignore = jnp.where(done, 1.0, ignore)
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]), jnp.zeros(2),
-                                      jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, 0.0, ignore)

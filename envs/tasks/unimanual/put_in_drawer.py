@@ -52,7 +52,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -159,14 +158,9 @@ class PutInDrawer(base.Task):
   def initialize(self, rng, qpos, variation):
     c = self.config
     k = jax.random.split(rng, 6)
-    front = jnp.array([base.uniform(k[0], *c["front_x"]), base.uniform(k[1], *c["front_y"])])
-    facing = c["facing"] + base.uniform(k[2], -c["yaw_jitter"], c["yaw_jitter"])
-    yaw = facing + jnp.pi / 2                          # the chest frame's -y is the outward normal
-    qpos = _arm_frame.set_placement(qpos, self._placement, self.frame.xy(front),
-                                    _arm_frame.wrap(self.frame.yaw(yaw)))
-    rot = _arm_frame.rotz(yaw)[:2, :2]
-    local = jnp.array([base.uniform(k[3], *c["item_across"]), -base.uniform(k[4], *c["item_out"])])
-    item = front + rot @ local
+    qpos, front, yaw = _arm_frame.place_facing_fixture(qpos, self.frame, self._placement, k[:3], c)
+    item = _arm_frame.in_front_of(front, yaw, base.uniform(k[3], *c["item_across"]),
+                                  base.uniform(k[4], *c["item_out"]))
     item_yaw = yaw + base.uniform(k[5], *c["item_yaw"])
     qpos = qpos.at[self._item_qpos:self._item_qpos + 7].set(jnp.concatenate([
         self.frame.xy(item), jnp.array([T + c["item_half"]]), base.yaw_quat(self.frame.yaw(item_yaw))]))
@@ -235,5 +229,4 @@ class PutInDrawer(base.Task):
                       carry_quat, carry_quat, tcp_quat])[kk]
     grip = jnp.array([1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0])[kk]
     ignore = jnp.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 1.0])[kk]
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, grip, ignore)

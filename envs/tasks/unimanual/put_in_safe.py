@@ -44,8 +44,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -66,6 +66,9 @@ WOOD = 'rgba="0.3 0.32 0.35 1"'
 def floor_z(level):
   """Height of a shelf's floor above the table (safe frame z)."""
   return PLINTH + level * (GAP + 2 * WALL)
+
+
+FLOORS = np.array([floor_z(i) for i in range(3)], np.float32)   # bottom, middle, top shelf
 
 
 @base.register
@@ -158,13 +161,9 @@ class PutInSafe(base.Task):
     c = self.config
     f = self.frame
     k = jax.random.split(rng, 6)
-    front = jnp.array([base.uniform(k[0], *c["front_x"]), base.uniform(k[1], *c["front_y"])])
-    facing = c["facing"] + base.uniform(k[2], -c["yaw_jitter"], c["yaw_jitter"])
-    yaw = facing + jnp.pi / 2                          # the safe frame's -y is the outward normal
-    qpos = _arm_frame.set_placement(qpos, self._safe_placement, f.xy(front), _arm_frame.wrap(f.yaw(yaw)))
-    rot = _arm_frame.rotz(yaw)[:2, :2]
-    stand = front + rot @ jnp.array([base.uniform(k[3], *c["stand_across"]),
-                                     -base.uniform(k[4], *c["stand_out"])])
+    qpos, front, yaw = _arm_frame.place_facing_fixture(qpos, f, self._safe_placement, k[:3], c)
+    stand = _arm_frame.in_front_of(front, yaw, base.uniform(k[3], *c["stand_across"]),
+                                   base.uniform(k[4], *c["stand_out"]))
     qpos = _arm_frame.set_placement(qpos, self._stand_placement, f.xy(stand), _arm_frame.wrap(f.yaw(yaw)))
     money_yaw = f.yaw(yaw + base.uniform(k[5], -c["money_yaw"], c["money_yaw"]))
     z = T + 2 * c["stand_half"][2] + c["money_half"][2]
@@ -176,10 +175,9 @@ class PutInSafe(base.Task):
     """bool [3]: the bundle's centre inside each shelf (bottom, middle, top)."""
     rot = data.xmat[self._safe].reshape(3, 3)
     local = rot.T @ (data.xpos[self._money] - data.xpos[self._safe])
-    floors = jnp.array([floor_z(i) for i in range(3)])
     inside_x = jnp.abs(local[0]) <= INNER_HALF_WIDTH
     inside_y = (local[1] >= self.config["inside_depth"]) & (local[1] <= DEPTH)
-    inside_z = (local[2] >= floors) & (local[2] <= floors + GAP)
+    inside_z = (local[2] >= FLOORS) & (local[2] <= FLOORS + GAP)
     return inside_x & inside_y & inside_z
 
   def success(self, data, info):
@@ -222,5 +220,4 @@ class PutInSafe(base.Task):
     quat = jnp.stack([grasp_quat, grasp_quat, tcp_quat, tcp_quat, carry_quat, tcp_quat, tcp_quat])[kk]
     grip = jnp.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])[kk]
     ignore = jnp.array([1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0])[kk]
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, grip, ignore)

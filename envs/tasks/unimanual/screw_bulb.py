@@ -64,15 +64,8 @@ class ScrewBulb(base.Task):
         "holder_jitter": 0.015,
         "lamp_x": (0.14, 0.22),
         "lamp_y": (0.04, 0.1),
-        "centre_tol": 0.01,
-        "seat_tol": 0.006,
-        "turn_threshold": 1.2,          # rad, clockwise while seated
-        # expert
-        "approach": 0.08,
-        "hover": 0.04,
-        "press": 0.002,
-        "turn_to": 1.5,
-        "wrist_margin": 0.75,           # grasp yaw this far counter-clockwise of the natural one
+        **_screw.DEFAULTS,
+        "centre_tol": 0.01,             # tighter than the jar's: the socket is narrower than a jar
     }
 
   def instructions(self):

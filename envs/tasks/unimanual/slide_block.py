@@ -26,7 +26,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -34,8 +33,6 @@ from envs.tasks.unimanual import _arm_frame
 
 T = scene_lib.TABLE_HEIGHT
 COLOURS = ("red", "green", "blue", "yellow")
-_RGBA = {"red": "0.85 0.15 0.15 1", "green": "0.2 0.7 0.25 1", "blue": "0.2 0.35 0.85 1",
-         "yellow": "0.92 0.8 0.15 1"}
 _DIRECTIONS = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))   # layout frame, before the yaw
 _FINGER_HALF = 0.01       # closed fingers' half thickness along the TCP x axis
 
@@ -81,7 +78,7 @@ class SlideBlock(base.Task):
     <body name="target_{col}" pos="0 0 {T + 0.0005}">
       {_arm_frame.placement_joints(f"target_{col}", damping=10.0)}
       <geom name="target_{col}_geom" class="visual" type="box" size="{th:g} {th:g} 0.0005" mass="0.1"
-            rgba="{_RGBA[col]}"/>
+            rgba="{base.NAMED_RGBA[col]}"/>
     </body>""" for col in COLOURS)
     # The block is drawn as a box, but collides through four vertical capsules in its corners (their
     # envelope is the box, faces touched along two lines): MJX's box-box contacts (3.17) launched a
@@ -170,5 +167,4 @@ class SlideBlock(base.Task):
     pos = jnp.where(hold, data.site_xpos[self._tcp], pos)
     quat = jnp.where(hold, robot.mat_to_quat(data.site_xmat[self._tcp].reshape(3, 3)), quat)
     ignore = jnp.where(hold, 1.0, ignore)
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]), jnp.zeros(2),
-                                      jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, 0.0, ignore)

@@ -59,7 +59,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -252,8 +251,5 @@ class StackCups(base.Task):
     quat_k = jnp.stack([down, down, place_quat, place_quat, tcp_quat, tcp_quat])[phase]
     grip = jnp.array([1.0, 0.0, 0.0, 0.0, 1.0, 1.0])[phase]
     ignore = jnp.array([0.0, 1.0, 0.0, 1.0, 1.0, 1.0])[phase]
-    pos_k = jnp.where(present, pos_k, tcp)
-    quat_k = jnp.where(present, quat_k, tcp_quat)
-    grip = jnp.where(present, grip, 1.0)
-    return controller_lib.make_action(jnp.stack([pos_k, pos_k]), jnp.stack([quat_k, quat_k]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    pos_k, quat_k, grip = _arm_frame.hold_still_unless(present, pos_k, quat_k, grip, tcp, tcp_quat)
+    return _arm_frame.arm_action(pos_k, quat_k, grip, ignore)

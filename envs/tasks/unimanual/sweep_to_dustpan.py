@@ -34,7 +34,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -177,8 +176,7 @@ class SweepToDustpan(base.Task):
     pos, quat, grip, ignore = sweep_keyframe(
         data, k, self.config, broom=self._broom, dirt=self._dirt, pan_xy=data.xpos[self._pan[v]][:2],
         tcp_site=self._tcp, natural_yaw=self.frame.yaw(_arm_frame.NATURAL_YAW))
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, grip, ignore)
 
 
 # -------------------------------------------------------------------------------------------------

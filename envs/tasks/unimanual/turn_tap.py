@@ -28,7 +28,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -157,5 +156,4 @@ class TurnTap(base.Task):
     quat = jnp.where(k <= 1, down, turn_quat)
     grip = jnp.where(k == 0, 1.0, 0.0)
     ignore = jnp.where(k == 0, 0.0, 1.0)
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, grip, ignore)
