@@ -1,6 +1,7 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
-(issue 10): close_jar, screw_bulb, place_wine, put_in_safe, insert_peg, stack_cups. (stack_blocks is
+(issue 10): close_jar, screw_bulb, place_wine, put_in_safe, insert_peg, stack_cups,
+put_in_cupboard. (stack_blocks is
 parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
 its expert is below the 95% bar; see the issue notes.)
 
@@ -34,13 +35,14 @@ from envs import robot
 from envs import rollout
 from envs import scene as scene_lib
 from envs.tasks.unimanual import _arm_frame
+from envs.tasks.unimanual import put_in_cupboard
 from envs.tasks.unimanual import put_in_safe
 from envs.tasks.unimanual import screw_bulb
 
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
          "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe",
-         "insert_peg", "stack_cups")
+         "insert_peg", "stack_cups", "put_in_cupboard")
 SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
 COLOURED = (*SCREWING, "insert_peg", "stack_cups")   # objects in per-episode colours (see _colours)
 EXPERT, NOOP, RANDOM = 0, 1, 2
@@ -191,6 +193,9 @@ def test_registered_with_reference_templates():
   assert len(bulbs) == 20 and bulbs[0] == "screw in the red light bulb" and "screw in the white light bulb" in bulbs
   assert envs.instructions("place_wine") == tuple(
       f"stack the wine bottle to the {s} of the rack" for s in ("left", "middle", "right"))
+  groceries = envs.instructions("put_in_cupboard")
+  assert len(groceries) == 9 and groceries[0] == "put the crackers in the cupboard"
+  assert "put the strawberry jello in the cupboard" in groceries and "put the sugar in the cupboard" in groceries
   assert envs.instructions("put_in_safe") == tuple(
       f"put the money away in the safe on the {s} shelf" for s in ("bottom", "middle", "top"))
   rings = envs.instructions("insert_peg")
@@ -227,6 +232,11 @@ def _success(env, d, variation, held=(-1, -1), task_state=None):
 def _set_free(env, d, body, pos, quat=(1.0, 0.0, 0.0, 0.0)):
   adr = env.task.bound.free_qpos(body)
   d.qpos[adr:adr + 7] = np.concatenate([pos, quat])
+
+
+def _yaw_quat(yaw):
+  """wxyz of a turn by `yaw` about the vertical."""
+  return [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
 
 
 def test_open_drawer_success_needs_the_named_drawer_out(envs_by_task):
@@ -337,7 +347,7 @@ def test_screwing_counts_clockwise_turns_only_while_seated(name, envs_by_task):
 
   def after(yaw, seated=True):
     pos = seat if seated else seat + [0.0, -0.25, 0.0]
-    _set_free(env, d, body, pos, [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    _set_free(env, d, body, pos, _yaw_quat(yaw))
     mujoco.mj_forward(env.mj_model, d)
     return update(mjx.put_data(env.mj_model, d), {"task": state, "variation": jnp.int32(3)})
 
@@ -610,10 +620,6 @@ def test_place_wine_success_needs_the_bottle_released_lying_in_the_named_slot(en
   task = env.task
   c = task.config
   slot = task.bound.slot("bottle")
-
-  def yaw_quat(yaw):
-    return [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
-
   for v in range(3):
     d = _initial(env, v, seed=v)
     assert not _success(env, d, v), "the bottle starts on the table"
@@ -622,19 +628,19 @@ def test_place_wine_success_needs_the_bottle_released_lying_in_the_named_slot(en
     points = [d.xpos[rack] + rot @ np.array([x, 0.0, c["slot_height"]]) for x in task.slot_x()]
     along = np.arctan2(rot[1, 1], rot[0, 1])
     for i, point in enumerate(points):
-      _set_free(env, d, "bottle", point, yaw_quat(along))
+      _set_free(env, d, "bottle", point, _yaw_quat(along))
       assert _success(env, d, v) == (i == v), f"variation {v}: bottle in slot {i}"
     point = points[v]
-    _set_free(env, d, "bottle", point, yaw_quat(along + np.pi))
+    _set_free(env, d, "bottle", point, _yaw_quat(along + np.pi))
     assert _success(env, d, v), "either way round (neck towards the arm)"
     assert not _success(env, d, v, held=(slot, -1)), "still held"
-    _set_free(env, d, "bottle", point + rot @ np.array([c["centre_tol"] + 0.01, 0.0, 0.0]), yaw_quat(along))
+    _set_free(env, d, "bottle", point + rot @ np.array([c["centre_tol"] + 0.01, 0.0, 0.0]), _yaw_quat(along))
     assert not _success(env, d, v), "shifted sideways out of the slot"
-    _set_free(env, d, "bottle", point + rot @ np.array([0.0, c["along_tol"] + 0.02, 0.0]), yaw_quat(along))
+    _set_free(env, d, "bottle", point + rot @ np.array([0.0, c["along_tol"] + 0.02, 0.0]), _yaw_quat(along))
     assert not _success(env, d, v), "pushed along the slot, half out of it"
-    _set_free(env, d, "bottle", point + [0.0, 0.0, 0.05], yaw_quat(along))
+    _set_free(env, d, "bottle", point + [0.0, 0.0, 0.05], _yaw_quat(along))
     assert not _success(env, d, v), "floating above the slot"
-    _set_free(env, d, "bottle", point, yaw_quat(along + 0.5))
+    _set_free(env, d, "bottle", point, _yaw_quat(along + 0.5))
     assert not _success(env, d, v), "across the slot's axis"
     _set_free(env, d, "bottle", point, [np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0])
     assert not _success(env, d, v), "standing upright"
@@ -652,7 +658,7 @@ def test_put_in_safe_success_needs_the_money_released_inside_the_named_shelf(env
     safe = task.bound.body("safe")
     rot, front = d.xmat[safe].reshape(3, 3).copy(), d.xpos[safe].copy()
     yaw = np.arctan2(rot[1, 0], rot[0, 0])
-    quat = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+    quat = _yaw_quat(yaw)
 
     def at(across, depth, level, lift=0.0):
       return front + rot @ np.array([across, depth, mod.floor_z(level) + mz + lift])
@@ -670,6 +676,38 @@ def test_put_in_safe_success_needs_the_money_released_inside_the_named_shelf(env
     assert not _success(env, d, v), "in front of the safe"
     _set_free(env, d, "money", at(0.0, 0.1, 3, lift=2 * mod.WALL), quat)
     assert not _success(env, d, v), "on top of the safe"
+
+
+def test_put_in_cupboard_success_needs_the_named_grocery_released_inside(envs_by_task):
+  env = envs_by_task["put_in_cupboard"]
+  task = env.task
+  mod = put_in_cupboard
+  for v in (0, 4, 8):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "every grocery starts on the table"
+    cupboard = task.bound.body("cupboard")
+    rot, front = d.xmat[cupboard].reshape(3, 3).copy(), d.xpos[cupboard].copy()
+    quat = _yaw_quat(np.arctan2(rot[1, 0], rot[0, 0]))
+    named, other = mod.BODIES[v], mod.BODIES[(v + 1) % len(mod.BODIES)]
+    start = d.qpos.copy()
+
+    def at(i, across, depth, lift=0.0):
+      return front + rot @ np.array([across, depth, mod.BASE + mod.HALF[i, 2] + lift])
+
+    _set_free(env, d, other, at((v + 1) % 9, 0.0, 0.1), quat)
+    assert not _success(env, d, v), f"variation {v}: another grocery in the cupboard"
+    d.qpos[:] = start
+    _set_free(env, d, named, at(v, 0.0, 0.1), quat)
+    assert _success(env, d, v), f"variation {v}: the named grocery in the cupboard"
+    assert not _success(env, d, v, held=(task.bound.slot(named), -1)), "still held"
+    _set_free(env, d, named, at(v, 0.0, task.config["inside_depth"] - 0.01), quat)
+    assert not _success(env, d, v), "sticking out of the cupboard"
+    _set_free(env, d, named, at(v, mod.INNER_HALF_WIDTH + 0.04, 0.1), quat)
+    assert not _success(env, d, v), "beside the cupboard"
+    _set_free(env, d, named, at(v, 0.0, -0.06), quat)
+    assert not _success(env, d, v), "in front of the cupboard"
+    _set_free(env, d, named, at(v, 0.0, 0.1, lift=mod.GAP + 2 * mod.WALL), quat)
+    assert not _success(env, d, v), "on top of the cupboard"
 
 
 # -------------------------------------------------------------------------------------------------
