@@ -1,7 +1,7 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
 (issue 10): close_jar, screw_bulb, place_wine, put_in_safe, insert_peg, stack_cups,
-put_in_cupboard. (stack_blocks is
+put_in_cupboard, sort_shape. (stack_blocks is
 parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
 its expert is below the 95% bar; see the issue notes.)
 
@@ -42,7 +42,7 @@ from envs.tasks.unimanual import screw_bulb
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
          "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe",
-         "insert_peg", "stack_cups", "put_in_cupboard")
+         "insert_peg", "stack_cups", "put_in_cupboard", "sort_shape")
 SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
 COLOURED = (*SCREWING, "insert_peg", "stack_cups")   # objects in per-episode colours (see _colours)
 EXPERT, NOOP, RANDOM = 0, 1, 2
@@ -203,6 +203,8 @@ def test_registered_with_reference_templates():
   cups = envs.instructions("stack_cups")
   assert len(cups) == 20 and cups[0] == "stack the other cups on top of the red cup"
   assert "stack the other cups on top of the teal cup" in cups
+  assert envs.instructions("sort_shape") == tuple(
+      f"put the {s} in the shape sorter" for s in ("cube", "cylinder", "triangular prism", "star", "moon"))
 
 
 # -------------------------------------------------------------------------------------------------
@@ -443,6 +445,54 @@ def test_insert_peg_success_needs_the_ring_released_down_the_named_spoke(envs_by
     tilted = [np.cos(0.2), np.sin(0.2), 0.0, 0.0]       # 0.4 rad about x
     _set_free(env, d, "ring", on_plate + [0.0, 0.0, 0.02], tilted)
     assert not _success(env, d, v, task_state=state0), "ring tilted on the spoke"
+
+
+def test_sort_shape_success_needs_the_named_shape_released_inside_the_sorter(envs_by_task):
+  env = envs_by_task["sort_shape"]
+  task = env.task
+  c = task.config
+  from envs.tasks.unimanual import sort_shape as mod
+  hz, h, ph = c["shape_half_height"], c["sorter_height"], c["plate_half"]
+  sx, sy = task.sorter_half()
+  ix, iy = task.inner_half()
+  for v in range(len(mod.SHAPES)):
+    d = _initial(env, v, seed=v)
+    start = d.qpos.copy()
+    origin, rot = d.xpos[task._sorter].copy(), d.xmat[task._sorter].reshape(3, 3).copy()
+
+    def at(x, y, z, shape=v):
+      """Puts the shape at (x, y, z) of the sorter's frame (z from the table)."""
+      d.qpos[:] = start
+      _set_free(env, d, mod.BODIES[shape], origin + rot @ np.array([x, y, z]))
+
+    def ok(**kw):
+      return _success(env, d, v, **kw)
+
+    assert not ok(), "all shapes on the table"
+    for hole in range(5):
+      at((hole - 2) * c["hole_spacing"], 0.0, hz)
+      assert ok(), f"variation {v}: on the floor under hole {hole}"
+    at(ix - 0.01, -(iy - 0.01), hz)
+    assert ok(), "in a corner of the inside"
+    at(0.0, 0.0, h - 2 * ph - 0.005)
+    assert ok(), "just under the top plate (falling)"
+    at(0.0, 0.0, hz)
+    assert not ok(held=(task.bound.slot(mod.BODIES[v]), -1)), "still held"
+    assert not ok(held=(-1, task.bound.slot(mod.BODIES[v]))), "held by the other gripper"
+    for other in range(5):
+      if other != v:
+        at(0.0, 0.0, hz, shape=other)
+        assert not ok(), f"variation {v}: shape {other} inside instead"
+    at(0.0, 0.0, h - c["insert"] + hz)
+    assert not ok(), "partly in the hole (as released)"
+    at(-c["hole_spacing"] / 2, 0.0, h + hz)
+    assert not ok(), "lying on the top plate"
+    at(0.0, sy + 0.04, hz)
+    assert not ok(), "beside the sorter (behind)"
+    at(0.0, -(sy + 0.04), hz)
+    assert not ok(), "in front of the sorter"
+    at(sx + 0.04, 0.0, hz)
+    assert not ok(), "beside the sorter (its end)"
 
 
 def test_stack_cups_success_needs_both_other_cups_released_on_the_named_cup(envs_by_task):
@@ -797,6 +847,11 @@ def _other_variation_done(env, state, other):
     cups_z = np.asarray(d.xpos[:, task._cup, 2])
     upright = np.asarray(d.xmat[:, task._cup, 2, 2]) > 0.99
     return np.where(present, stacked, ((cups_z < T + 0.005) & upright).all(axis=-1))
+  if env.name == "sort_shape":
+    # The other variation's shape went into the sorter, the episode's own named shape did not.
+    inside = np.asarray(jax.vmap(task.inside)(d))
+    own = np.asarray(state.info["variation"])
+    return inside[idx, other] & ~inside[idx, own]
   # The other tasks: the other variation's own success condition holds.
   info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
   return np.asarray(jax.vmap(task.success)(d, info))
