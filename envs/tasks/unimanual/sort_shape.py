@@ -45,7 +45,7 @@ Expert (6 keyframes; from the current poses, like RLBench's waypoints):
 The scene runs 8 Newton iterations (`scene_defaults`; with 3, see the class).
 
 Measured (MJX on CPU, 2026-12-18, jit + scan over vmap'd env.step, 7 keyframes, variations in
-turn): right arm 30/30 (seeds 0-29, 6 episodes per shape), each from keyframe 4 (the release) on
+turn): right arm 40/40 (seeds 0-39, 8 episodes per shape), each from keyframe 4 (the release) on
 and still at keyframe 6; left arm 10/10 (seeds 0-9), also from keyframe 4 on; every shape welded
 at keyframe 1; deepest overlap of two geoms 2.7 mm (a finger on the triangle's blunted apex
 corners; the other shapes <= 1.9 mm); the sorter shoved <= 0.01 mm, the other shapes moved <= 0.1
