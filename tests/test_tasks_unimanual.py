@@ -1,9 +1,9 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
 (issue 10): close_jar, screw_bulb, place_wine, put_in_safe, insert_peg, stack_cups,
-put_in_cupboard, sort_shape. (stack_blocks is
-parked as envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip:
-its expert is below the 95% bar; see the issue notes.)
+put_in_cupboard, sort_shape, place_cups. (stack_blocks is parked as
+envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip: its
+expert is below the 95% bar; see the issue notes.)
 
 Success conditions on hand-set states (so that they cannot hold by accident, and each variation checks
 its own object); the left-arm layout is the right-arm one turned by a half turn; scripted-expert,
@@ -42,7 +42,7 @@ from envs.tasks.unimanual import screw_bulb
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
          "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe",
-         "insert_peg", "stack_cups", "put_in_cupboard", "sort_shape")
+         "insert_peg", "stack_cups", "put_in_cupboard", "sort_shape", "place_cups")
 SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
 COLOURED = (*SCREWING, "insert_peg", "stack_cups")   # objects in per-episode colours (see _colours)
 EXPERT, NOOP, RANDOM = 0, 1, 2
@@ -205,6 +205,8 @@ def test_registered_with_reference_templates():
   assert "stack the other cups on top of the teal cup" in cups
   assert envs.instructions("sort_shape") == tuple(
       f"put the {s} in the shape sorter" for s in ("cube", "cylinder", "triangular prism", "star", "moon"))
+  assert envs.instructions("place_cups") == (
+      "place 1 cup on the cup holder", "place 2 cups on the cup holder", "place 3 cups on the cup holder")
 
 
 # -------------------------------------------------------------------------------------------------
@@ -764,6 +766,64 @@ def test_put_in_cupboard_success_needs_the_named_grocery_released_inside(envs_by
 # Layout: randomised, within the acting arm's reach, and the left arm's layout is the right arm's
 # turned by a half turn about the vertical midway between the arm bases.
 
+def test_place_cups_success_needs_exactly_the_asked_number_of_mugs_released_on_pegs(envs_by_task):
+  env = envs_by_task["place_cups"]
+  task = env.task
+  c = task.config
+  from envs.tasks.unimanual import place_cups as mod
+  reach = c["half_width"] + c["handle_hole"]            # the hole's centre from the mug's axis
+  for v in (0, 1, 2):
+    d = _initial(env, v, seed=v)
+    state0 = jax.tree.map(np.asarray, task.initialize(jax.random.key(v), jnp.asarray(d.qpos), jnp.int32(v))[1])
+    start = d.qpos.copy()
+    plate_top = d.xpos[task._holder][2] + 2 * c["plate_half"][2]
+    pegs = [d.geom_xpos[int(g)].copy() for g in task._peg]
+    peg_top = pegs[0][2] + c["peg_half"][1]
+    yaw = _arm_frame.yaw_of(d.xmat[task._holder].reshape(3, 3)) + np.pi / 2
+    handle = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    quat = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+
+    def hang(mug, peg, offset=(0.0, 0.0, 0.0), q=quat):
+      """The mug standing on the plate, its handle's hole centred on the peg (plus `offset`)."""
+      _set_free(env, d, mod.MUGS[mug], pegs[peg] * [1, 1, 0] + [0.0, 0.0, plate_top] - reach * handle
+                + np.asarray(offset), q)
+
+    def ok(n, **kw):
+      d.qpos[:] = start
+      for i in range(n):
+        hang(i, (i + v) % 3)
+      return _success(env, d, v, task_state=state0, **kw)
+
+    assert not ok(0), "all mugs on the table"
+    for n in (1, 2, 3):
+      assert ok(n) == (n == v + 1), f"variation {v}: {n} mugs on the holder"
+    n = v + 1
+    assert not ok(n, held=(task.bound.slot(mod.MUGS[0]), -1)), "a mug on the holder still held"
+
+    def last(offset=(0.0, 0.0, 0.0), q=quat):
+      d.qpos[:] = start
+      for i in range(n - 1):
+        hang(i, i)
+      hang(n - 1, n - 1, offset, q)
+      return _success(env, d, v, task_state=state0)
+
+    assert last([0.009, 0.009, 0.0]), "the handle against the peg in a corner of its hole"
+    if n < 3:
+      assert not ok(n, held=(-1, task.bound.slot(mod.MUGS[2]))), "a mug off the holder held (other gripper)"
+    assert not last([0.045, 0.0, 0.0]), f"variation {v}: the last mug beside its peg (4.5 cm along the row)"
+    assert not last(-0.045 * handle), "the last mug's handle in front of the peg"
+    above = peg_top - (plate_top + c["handle_z"] - c["handle_half_height"]) + 0.01
+    assert not last([0.0, 0.0, above]), "the last mug's handle 1 cm above the peg's top"
+    co, si = np.cos(0.35), np.sin(0.35)                 # a tilt of 0.7 rad about the world x, after the yaw
+    tipped = [co * quat[0], si * quat[0], -si * quat[3], co * quat[3]]
+    assert not last(q=tipped), "the last mug tipped on its peg"
+    if v == 1:
+      d.qpos[:] = start
+      hang(0, 0)
+      hang(1, 0, [0.0, 0.0, 0.03])
+      assert not _success(env, d, v, task_state=state0), "two mugs on one peg count once"
+
+
 @pytest.mark.parametrize("name", TASKS)
 def test_placement_is_random_and_the_left_layout_is_a_half_turn(name, envs_by_task):
   right = envs_by_task[name]
@@ -852,6 +912,9 @@ def _other_variation_done(env, state, other):
     inside = np.asarray(jax.vmap(task.inside)(d))
     own = np.asarray(state.info["variation"])
     return inside[idx, other] & ~inside[idx, own]
+  if env.name == "place_cups":
+    # The expert of variation `other` put other + 1 mugs on the holder's pegs.
+    return np.asarray(jax.vmap(task.num_placed)(d)) == other + 1
   # The other tasks: the other variation's own success condition holds.
   info = {**state.info, "variation": jnp.asarray(other, jnp.int32)}
   return np.asarray(jax.vmap(task.success)(d, info))
@@ -871,12 +934,24 @@ def test_expert_succeeds(runner):
   assert trace.shape[0] - 1 <= env.task.num_expert_steps
 
 
+# Tasks whose variations are nested counts (placing n mugs passes through placing fewer, released:
+# the episode of a smaller count succeeds on the way, as in RLBench). The other-instruction test
+# gives them the previous variation's expert (a smaller count) and leaves out the smallest count's
+# episode (its other instruction, the largest count, succeeds on the way).
+NESTED_COUNTS = ("place_cups",)
+
+
 def test_expert_for_another_instruction_fails(runner):
   """The expert for variation v+1 does its job (opens that drawer, ...), and episode v fails."""
   env = runner.env
-  state, trace, success = runner(EXPERT, seed=1, num_steps=env.task.num_expert_steps, shift=1)
-  assert not success.any(), f"{env.name}: the other instruction's expert succeeded: {success}"
-  other = (np.asarray(state.info["variation"]) + 1) % env.num_variations
+  shift = -1 if env.name in NESTED_COUNTS else 1
+  state, trace, success = runner(EXPERT, seed=1, num_steps=env.task.num_expert_steps,
+                                 shift=shift % env.num_variations)
+  variation = np.asarray(state.info["variation"])
+  other = (variation + shift) % env.num_variations
+  checked = other < variation if env.name in NESTED_COUNTS else np.ones(other.shape, bool)
+  assert checked.any()
+  assert not success[checked].any(), f"{env.name}: the other instruction's expert succeeded: {success}"
   known_penetration = None     # the goal checks below still run; the xfail comes after them
   try:
     check_plausible(env, trace, state)
@@ -884,7 +959,7 @@ def test_expert_for_another_instruction_fails(runner):
     if env.name not in KNOWN_PENETRATION or "overlap" not in str(e):
       raise
     known_penetration = f"{KNOWN_PENETRATION[env.name]}: {e}"
-  done = _other_variation_done(env, state, other)
+  done = _other_variation_done(env, state, other)[checked]
   assert done.mean() >= 0.95, f"{env.name}: the other variation's goal was reached in {done.mean():.0%}"
   if known_penetration:
     pytest.xfail(known_penetration)
