@@ -1,9 +1,8 @@
 """Unimanual tasks of the pretraining suite, part 1 (issue 7): open_drawer, slide_block,
 sweep_to_dustpan, meat_off_grill, turn_tap, push_buttons, put_in_drawer, drag_stick, and of part 2
 (issue 10): close_jar, screw_bulb, place_wine, put_in_safe, insert_peg, stack_cups,
-put_in_cupboard, sort_shape, place_cups. (stack_blocks is parked as
-envs/tasks/unimanual/stack_blocks.py.wip, its tests in tests/test_tasks_unimanual_wip.py.wip: its
-expert is below the 95% bar; see the issue notes.)
+put_in_cupboard, sort_shape, place_cups; and stack_blocks (issue 7, back from parking with 8 solver
+iterations).
 
 Success conditions on hand-set states (so that they cannot hold by accident, and each variation checks
 its own object); the left-arm layout is the right-arm one turned by a half turn; scripted-expert,
@@ -42,7 +41,8 @@ from envs.tasks.unimanual import screw_bulb
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
          "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe",
-         "insert_peg", "stack_cups", "put_in_cupboard", "sort_shape", "place_cups")
+         "insert_peg", "stack_cups", "put_in_cupboard", "sort_shape", "place_cups",
+         "stack_blocks")
 SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turning (see _screw)
 COLOURED = (*SCREWING, "insert_peg", "stack_cups")   # objects in per-episode colours (see _colours)
 EXPERT, NOOP, RANDOM = 0, 1, 2
@@ -174,6 +174,8 @@ def test_registered_with_reference_templates():
     assert name in envs.ALL_UNIMANUAL_TASKS
     assert envs.REGISTRY[name].kind == "unimanual"
   assert envs.instructions("open_drawer") == tuple(f"open the {d} drawer" for d in ("top", "middle", "bottom"))
+  assert envs.instructions("stack_blocks") == tuple(
+      f"stack {n} {c} blocks" for n in (2, 3, 4) for c in ("red", "blue"))
   assert envs.instructions("slide_block") == tuple(
       f"slide the block to {c} target" for c in ("red", "green", "blue", "yellow"))
   assert envs.instructions("sweep_to_dustpan") == ("sweep dirt to the tall dustpan",
@@ -728,6 +730,39 @@ def test_put_in_safe_success_needs_the_money_released_inside_the_named_shelf(env
     assert not _success(env, d, v), "in front of the safe"
     _set_free(env, d, "money", at(0.0, 0.1, 3, lift=2 * mod.WALL), quat)
     assert not _success(env, d, v), "on top of the safe"
+
+
+def test_stack_blocks_success_needs_exactly_the_named_stack(envs_by_task):
+  env = envs_by_task["stack_blocks"]
+  task = env.task
+  from envs.tasks.unimanual import stack_blocks as mod
+  h = task.config["block_half"]
+  names = mod.block_names()
+  for v, (count, colour) in enumerate(mod.VARIATIONS):
+    d = _initial(env, v, seed=v)
+    assert not _success(env, d, v), "blocks start apart"
+    target = d.xpos[task._target].copy()
+    initial = d.qpos.copy()
+
+    def stack(col, n, dx=0.0):
+      d.qpos[:] = initial
+      for level in range(n):
+        _set_free(env, d, names[col * mod.BLOCKS_PER_COLOUR + level],
+                  [target[0] + dx * level, target[1], T + h + 2 * h * level])
+
+    stack(colour, count)
+    assert _success(env, d, v), f"variation {v}: {count} {mod.COLOURS[colour]} stacked"
+    last = task.bound.slot(names[colour * mod.BLOCKS_PER_COLOUR + count - 1])
+    assert not _success(env, d, v, held=(last, -1)), "the top block still held"
+    stack(colour, count - 1)
+    assert not _success(env, d, v), "one block short"
+    if count < mod.BLOCKS_PER_COLOUR:
+      stack(colour, count + 1)
+      assert not _success(env, d, v), "one block too many"
+    stack(1 - colour, count)
+    assert not _success(env, d, v), "the other colour stacked"
+    stack(colour, count, dx=0.05)
+    assert not _success(env, d, v), "a staircase, not a stack"
 
 
 def test_put_in_cupboard_success_needs_the_named_grocery_released_inside(envs_by_task):

@@ -126,6 +126,15 @@ def frame_quat(approach, finger):
   return robot.mat_to_quat(jnp.stack([x, y, z], axis=1))
 
 
+def level(axis):
+  """The rotation (about a horizontal axis) taking the unit vector `axis` onto the vertical."""
+  up = jnp.array([0.0, 0.0, 1.0])
+  v = jnp.cross(axis, up)
+  c = jnp.dot(axis, up)
+  k = jnp.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+  return jnp.eye(3) + k + k @ k / jnp.maximum(1.0 + c, 1e-3)   # (a cup upside down: no NaN)
+
+
 def arm_action(pos, quat, gripper_open, ignore_collisions):
   """A unimanual expert's keyframe as an env action: the same one for both arms (the env keeps the
   other arm parked)."""

@@ -62,12 +62,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
 from envs.tasks.unimanual import _arm_frame
-from envs.tasks.unimanual import stack_cups
 
 T = scene_lib.TABLE_HEIGHT
 MUGS = ("mug_a", "mug_b", "mug_c")
@@ -262,7 +260,7 @@ class PlaceCups(base.Task):
     # Place: upright, handle towards the holder's far side, hole over the peg's axis.
     holder_yaw = _arm_frame.yaw_of(data.xmat[self._holder].reshape(3, 3))
     turn = _arm_frame.wrap(holder_yaw + jnp.pi / 2 - mug_yaw)
-    turned = _arm_frame.rotz(turn) @ stack_cups._level(rot[:, 2])
+    turned = _arm_frame.rotz(turn) @ _arm_frame.level(rot[:, 2])
     peg = self.peg_tops(data)[info["task"]["peg"][i]]
     target = jnp.concatenate([peg[:2], self.plate_top(data)[None] + c["drop"]])
     target = target - (turned @ rot @ self.hole_local) * jnp.array([1.0, 1.0, 0.0])
@@ -276,8 +274,5 @@ class PlaceCups(base.Task):
     quat_k = jnp.stack([down, down, place_quat, place_quat, tcp_quat, tcp_quat])[phase]
     grip = jnp.array([1.0, 0.0, 0.0, 0.0, 1.0, 1.0])[phase]
     ignore = jnp.array([0.0, 1.0, 0.0, 1.0, 1.0, 1.0])[phase]
-    pos_k = jnp.where(active, pos_k, tcp)
-    quat_k = jnp.where(active, quat_k, tcp_quat)
-    grip = jnp.where(active, grip, 1.0)
-    return controller_lib.make_action(jnp.stack([pos_k, pos_k]), jnp.stack([quat_k, quat_k]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    pos_k, quat_k, grip = _arm_frame.hold_still_unless(active, pos_k, quat_k, grip, tcp, tcp_quat)
+    return _arm_frame.arm_action(pos_k, quat_k, grip, ignore)

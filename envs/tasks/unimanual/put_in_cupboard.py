@@ -28,7 +28,20 @@ Expert (5 keyframes), top-down, the fingers across the grocery's narrow side:
      the floor (the hand keeps its orientation; the target follows from where the grocery sits in the
      hand now);
   3. straight in: the grocery's centre `insert` behind the front face;
-  4. straight down until its bottom is `drop` above the floor, and open.
+  4. straight down until its bottom is `drop` above the floor, and open (repeated once released,
+     this keyframe holds the hand still).
+
+Layout notes: top-down IK from the home pose misses in a band 0.25-0.33 m in front of the arm's base
+at these heights, so the grid's near row is at least 0.3 m from it (a first layout, its near row
+0.25 m from the base, failed 1 of 18 episodes there); the cupboard faces the base nearly head-on, so
+its front corner stays clear of the hand over the far row's outer cell (turned more, it blocked the
+hand in 3 of 45 episodes).
+
+Measured (MJX on CPU, 2026-12-18, jit + scan over vmap'd env.step, 6 keyframes, the 9 variations in
+turn): right arm 27/27 (seeds 36-62), left arm 9/9 (seeds 0-8), success from keyframe 4 on; IK
+position residual <= 1 mm in every keyframe; deepest overlap of two geoms 1.1 mm. In 5 of the 27
+right-arm episodes the arm knocked a neighbour of the grasped grocery (near the base) 3-10 cm aside
+while carrying it away; not fixed. benchmarks/task_success has not been run on it yet.
 """
 from __future__ import annotations
 
@@ -80,9 +93,9 @@ class PutInCupboard(base.Task):
         "front_x": (0.26, 0.32),       # layout frame: the cupboard's front centre
         "front_y": (0.07, 0.1),
         "facing": -1.62,               # layout-frame yaw of the front's outward normal (about towards the base)
-        "yaw_jitter": 0.12,
+        "yaw_jitter": 0.1,
         "grid_x": (0.06, 0.19, 0.32),  # layout frame: the grid's columns and rows
-        "grid_y": (-0.215, -0.12, -0.025),
+        "grid_y": (-0.22, -0.13, -0.045),
         "cell_jitter": 0.008,
         "grocery_yaw": 0.2,
         "inside_depth": 0.04,

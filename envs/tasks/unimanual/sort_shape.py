@@ -58,7 +58,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import controller as controller_lib
 from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
@@ -304,5 +303,4 @@ class SortShape(base.Task):
     quat = jnp.stack([down, down, carried, carried, tcp_quat, tcp_quat])[kk]
     grip = jnp.array([1.0, 0.0, 0.0, 0.0, 1.0, 1.0])[kk]
     ignore = jnp.array([0.0, 1.0, 0.0, 1.0, 1.0, 1.0])[kk]
-    return controller_lib.make_action(jnp.stack([pos, pos]), jnp.stack([quat, quat]),
-                                      jnp.full(2, grip), jnp.full(2, ignore))
+    return _arm_frame.arm_action(pos, quat, grip, ignore)

@@ -72,15 +72,6 @@ PARTS = ("floor", "wall_px", "wall_nx", "wall_py", "wall_ny")   # each cup's geo
 STEPS_PER_CUP = 6
 
 
-def _level(axis):
-  """The rotation (about a horizontal axis) taking the unit vector `axis` onto the vertical."""
-  up = jnp.array([0.0, 0.0, 1.0])
-  v = jnp.cross(axis, up)
-  c = jnp.dot(axis, up)
-  k = jnp.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-  return jnp.eye(3) + k + k @ k / jnp.maximum(1.0 + c, 1e-3)   # (a cup upside down: no NaN)
-
-
 @base.register
 class StackCups(base.Task):
   name = "stack_cups"
@@ -239,7 +230,7 @@ class StackCups(base.Task):
     turns = _arm_frame.wrap(top_yaw - cup_yaw) + jnp.pi / 2 * jnp.arange(-2, 3)
     hand_yaw = _arm_frame.yaw_of(tcp_rot)
     turn = turns[jnp.argmin(jnp.abs(_arm_frame.wrap(hand_yaw + turns - natural)))]
-    turned = _arm_frame.rotz(turn) @ _level(rot[:, 2])
+    turned = _arm_frame.rotz(turn) @ _arm_frame.level(rot[:, 2])
     target = jnp.concatenate([data.xpos[self._cup[named], :2],
                               top_pos[2:] + self.rise + c["drop"]])
     place = target + turned @ (tcp - pos)
