@@ -38,10 +38,10 @@ its front corner stays clear of the hand over the far row's outer cell (turned m
 hand in 3 of 45 episodes).
 
 Measured (MJX on CPU, 2026-12-18, jit + scan over vmap'd env.step, 6 keyframes, the 9 variations in
-turn): right arm 27/27 (seeds 36-62), left arm 9/9 (seeds 0-8), success from keyframe 4 on; IK
-position residual <= 1 mm in every keyframe; deepest overlap of two geoms 1.1 mm. In 5 of the 27
-right-arm episodes the arm knocked a neighbour of the grasped grocery (near the base) 3-10 cm aside
-while carrying it away; not fixed. benchmarks/task_success has not been run on it yet.
+turn): right arm 27/27 (seeds 36-62), left arm 18/18 (seeds 9-26), success from keyframe 4 on; IK
+position residual <= 1 mm in every keyframe; deepest overlap of two geoms 1.2 mm. In 5 of the 27
+right-arm and 2 of the 18 left-arm episodes the arm knocked a neighbour of the grasped grocery 3-10
+cm aside while carrying it away; not fixed. benchmarks/task_success has not been run on it yet.
 """
 from __future__ import annotations
 

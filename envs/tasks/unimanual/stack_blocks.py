@@ -42,7 +42,7 @@ Measured (2026-12-16, CPU, 32 seeds per variation): this expert 97-100% per vari
 C-MuJoCo replica of env.step (same model, controller plan, welds and grasp rule; not MJX); in MJX only
 an earlier draft of it on 16 seeds of the two count-4 variations (31/32). The remaining replica
 failures: a released top block that stays ~7-13 mm above its level (tilted on the stack) and is then
-knocked off as the hand leaves. benchmarks/task_success has not been run on it yet.
+knocked off as the hand leaves.
 
 The scene runs 8 Newton iterations (`scene_defaults`, as stack_cups). With the scene's 3, in MJX on
 CPU (2026-12-18, this expert, 2 seeds per variation, success at any of 18 keyframes) it succeeded in
@@ -50,8 +50,8 @@ CPU (2026-12-18, this expert, 2 seeds per variation, success at any of 18 keyfra
 episodes; in a count-2 one the 2nd block was released 1.4 block heights too high and fell off), and
 once the 4th block was not on the stack when the keyframes ran out.
 With 8 (MJX on CPU, 2026-12-18, jit + scan over vmap'd env.step, 17 keyframes, the 6 variations in
-turn): right arm 48/48 (seeds 0-47), left arm: see the issue notes; deepest overlap of two geoms
-1.0 mm (a finger in a held block).
+turn): right arm 48/48 (seeds 0-47), left arm 12/12 (seeds 0-11); deepest overlap of two geoms
+1.0 mm (a finger in a held block). benchmarks/task_success has not been run with 8 iterations.
 """
 from __future__ import annotations
 
