@@ -31,9 +31,9 @@ Expert (5 keyframes), top-down, the fingers across the grocery's narrow side:
   4. straight down until its bottom is `drop` above the floor, and open (repeated once released,
      this keyframe holds the hand still).
 
-Layout notes: top-down IK from the home pose misses in a band 0.25-0.33 m in front of the arm's base
-at these heights, so the grid's near row is at least 0.3 m from it (a first layout, its near row
-0.25 m from the base, failed 1 of 18 episodes there); the cupboard faces the base nearly head-on, so
+Layout notes: top-down IK from the home pose misses closer than about 0.27 m in front of the arm's
+base at these heights (mapped for 0.19-0.27 m), so the grid's near row is 0.3 m from it (a layout
+with the near row 0.25 m from the base failed 1 of 18 episodes there); the cupboard faces the base nearly head-on, so
 its front corner stays clear of the hand over the far row's outer cell (turned more, it blocked the
 hand in 3 of 45 episodes).
 
