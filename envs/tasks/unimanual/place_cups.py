@@ -66,6 +66,7 @@ from envs import robot
 from envs import scene as scene_lib
 from envs.tasks import base
 from envs.tasks.unimanual import _arm_frame
+from envs.tasks.unimanual import stack_cups
 
 T = scene_lib.TABLE_HEIGHT
 MUGS = ("mug_a", "mug_b", "mug_c")
@@ -128,7 +129,7 @@ class PlaceCups(base.Task):
 
   def assets(self):
     c = self.config
-    w, h, t, f = c["half_width"], c["height"], c["wall_half"], c["floor_half"]
+    w, t = c["half_width"], c["wall_half"]
     hole, b, hh, hz = c["handle_hole"], c["handle_bar"], c["handle_half_height"], c["handle_z"]
     (pw, ph), (px, py, pz) = c["peg_half"], c["plate_half"]
     if not 2 * w - 3 * t > robot.FINGER_MAX + 0.016 + 0.003:
@@ -150,22 +151,13 @@ class PlaceCups(base.Task):
             size="{px:g} {py:g} {pz:g}" mass="1" rgba="0.45 0.35 0.25 1"/>
       {pegs}
     </body>"""
-    hw, zc = 0.5 * h - f, 0.5 * h + f
-    walls = {"wall_px": (f"{w - t:g} 0", f"{t:g} {w:g} {hw:g}"),
-             "wall_nx": (f"{t - w:g} 0", f"{t:g} {w:g} {hw:g}"),
-             "wall_py": (f"0 {w - t:g}", f"{w:g} {t:g} {hw:g}"),
-             "wall_ny": (f"0 {t - w:g}", f"{w:g} {t:g} {hw:g}")}
     # The handle: two side bars from the +x wall's outer face out, a far bar across their ends.
     handle = {"handle_l": (f"{w + hole:g} {hole + b:g}", f"{hole:g} {b:g} {hh:g}"),
               "handle_r": (f"{w + hole:g} {-hole - b:g}", f"{hole:g} {b:g} {hh:g}"),
               "handle_far": (f"{w + 2 * hole + b:g} 0", f"{b:g} {hole + 2 * b:g} {hh:g}")}
     mugs = []
     for i, mug in enumerate(MUGS):
-      geoms = [f'<geom name="{mug}_floor" class="object" type="box" pos="0 0 {f:g}" '
-               f'size="{w - t:g} {w - t:g} {f:g}" density="{c["floor_density"]:g}" rgba="0.9 0.9 0.85 1"/>']
-      for part, (xy, size) in walls.items():
-        geoms.append(f'<geom name="{mug}_{part}" class="object" type="box" pos="{xy} {zc:g}" size="{size}" '
-                     f'density="{c["wall_density"]:g}" rgba="0.9 0.9 0.85 1"/>')
+      geoms = stack_cups.cup_geoms(mug, c, "0.9 0.9 0.85 1")
       for part, (xy, size) in handle.items():
         geoms.append(f'<geom name="{mug}_{part}" class="object" type="box" pos="{xy} {hz:g}" size="{size}" '
                      f'density="{c["wall_density"]:g}" rgba="0.9 0.9 0.85 1"/>')

@@ -72,6 +72,25 @@ PARTS = ("floor", "wall_px", "wall_nx", "wall_py", "wall_ny")   # each cup's geo
 STEPS_PER_CUP = 6
 
 
+def cup_geoms(cup: str, config, rgba: str) -> list[str]:
+  """MJCF geoms of a square, open-topped cup of boxes named `cup` (PARTS; origin at the centre of its
+  bottom): a floor plate and four walls from its top to the rim, of config "half_width", "height",
+  "wall_half", "floor_half", "floor_density", "wall_density". Shared with place_cups' mugs."""
+  w, h, t, f = config["half_width"], config["height"], config["wall_half"], config["floor_half"]
+  hw, zc = 0.5 * h - f, 0.5 * h + f          # walls: from the floor plate's top to the rim
+  walls = {"wall_px": (f"{w - t:g} 0", f"{t:g} {w:g} {hw:g}"),
+           "wall_nx": (f"{t - w:g} 0", f"{t:g} {w:g} {hw:g}"),
+           "wall_py": (f"0 {w - t:g}", f"{w:g} {t:g} {hw:g}"),
+           "wall_ny": (f"0 {t - w:g}", f"{w:g} {t:g} {hw:g}")}
+  # The floor plate's edges lie under the middle of the walls (not flush with their faces).
+  geoms = [f'<geom name="{cup}_floor" class="object" type="box" pos="0 0 {f:g}" size="{w - t:g} {w - t:g} {f:g}" '
+           f'density="{config["floor_density"]:g}" rgba="{rgba}"/>']
+  for part, (xy, size) in walls.items():
+    geoms.append(f'<geom name="{cup}_{part}" class="object" type="box" pos="{xy} {zc:g}" size="{size}" '
+                 f'density="{config["wall_density"]:g}" rgba="{rgba}"/>')
+  return geoms
+
+
 @base.register
 class StackCups(base.Task):
   name = "stack_cups"
@@ -116,27 +135,16 @@ class StackCups(base.Task):
 
   def assets(self):
     c = self.config
-    w, h, t, f = c["half_width"], c["height"], c["wall_half"], c["floor_half"]
+    w, t = c["half_width"], c["wall_half"]
     # The inner finger (open: 4 cm from the TCP, 1.6 cm thick) must clear the far wall's inner face.
     if not 2 * w - 3 * t > robot.FINGER_MAX + 0.016 + 0.003:
       raise ValueError(f"stack_cups: half_width {w} leaves the open inner finger no room in the cup")
-    hw, zc = 0.5 * h - f, 0.5 * h + f          # walls: from the floor plate's top to the rim
-    walls = {"wall_px": (f"{w - t:g} 0", f"{t:g} {w:g} {hw:g}"),
-             "wall_nx": (f"{t - w:g} 0", f"{t:g} {w:g} {hw:g}"),
-             "wall_py": (f"0 {w - t:g}", f"{w:g} {t:g} {hw:g}"),
-             "wall_ny": (f"0 {t - w:g}", f"{w:g} {t:g} {hw:g}")}
     cups = []
     for i, cup in enumerate(CUPS):
-      # The floor plate's edges lie under the middle of the walls (not flush with their faces).
-      geoms = [f'<geom name="{cup}_floor" class="object" type="box" pos="0 0 {f:g}" size="{w - t:g} {w - t:g} {f:g}" '
-               f'density="{c["floor_density"]:g}" rgba="0.8 0.8 0.8 1"/>']
-      for part, (xy, size) in walls.items():
-        geoms.append(f'<geom name="{cup}_{part}" class="object" type="box" pos="{xy} {zc:g}" size="{size}" '
-                     f'density="{c["wall_density"]:g}" rgba="0.8 0.8 0.8 1"/>')
       cups.append(f"""
     <body name="{cup}" pos="{0.05 + 0.15 * i:g} -0.15 {T}">
       <freejoint/>
-      {"".join(geoms)}
+      {"".join(cup_geoms(cup, c, "0.8 0.8 0.8 1"))}
     </body>""")
     return scene_lib.TaskAssets(worldbody="".join(cups), graspable=CUPS)
 
