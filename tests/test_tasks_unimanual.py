@@ -957,6 +957,11 @@ def _other_variation_done(env, state, other):
 
 # Known, not fixed (2026-12-16, CPU, seed 1, one episode per variation): in meat_off_grill's
 # other-instruction episodes a fingertip sinks 11.9 mm into the chicken (the tolerance is 10 mm).
+# Found 2026-12-18 (10.7 mm then): in that episode (the chicken's), the grasp welded the capsule
+# 5.5 mm off the fingers' centre line and level with the TCP instead of 4 mm above it (fingers at
+# 15.6 / 6.5 mm instead of the usual ~19 / 19), so both fingers squeeze a welded chicken: 10.2 and
+# 8.2 mm deep. MJX's contacts (mjx.forward on the recorded qpos) agree with C MuJoCo's: the
+# contacts are found, not missed. The same seed's steak episode and seed 0's two are within 1.2 mm.
 KNOWN_PENETRATION = {"meat_off_grill": "a fingertip sinks into the chicken beyond PENETRATION_TOL"}
 
 
