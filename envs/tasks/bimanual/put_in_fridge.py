@@ -192,9 +192,7 @@ class PutInFridge(base.Task):
     fin_quat = base.top_down_quat(fridge_yaw + angle + jnp.pi / 2)
     hinge = data.xpos[self._door]
     goal = jnp.asarray(c["swing"])[jnp.clip(k - 2, 0, 2)]
-    turn = _arm_frame.rotz(goal - angle)
-    swung = hinge + turn @ (tcp[0] - hinge)
-    swung_quat = robot.mat_to_quat(turn @ tcp_rot[0])
+    swung, swung_quat = _arm_frame.swing(hinge, _arm_frame.rotz(goal - angle), tcp[0], tcp_rot[0])
     right_pos = jnp.select([k == 0, k == 1, k <= 4], [fin.at[2].add(c["approach_height"]), fin, swung],
                            tcp[0])
     right_quat = jnp.select([k <= 1, k <= 4], [fin_quat, swung_quat], hold_quat[0])

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs import controller as controller_lib
 from envs import robot
@@ -68,40 +69,49 @@ OVEN_COLLISION = (f'contype="{robot.TABLE}" conaffinity="'
 class TakeOutTray(base.Task):
   name = "take_out_tray"
   kind = "bimanual"
-  num_expert_steps = 8
+  num_expert_steps = 12
   scene_defaults = {"solver_iterations": 8}
 
   @classmethod
   def default_config(cls):
     return {
         # oven (oven frame: origin on the table top under the opening's centre, x out of the opening)
-        "inner_half_size": (0.10, 0.16, 0.07),   # inner volume (depth, width, height) half extents
+        "inner_half_size": (0.10, 0.21, 0.07),   # inner volume (depth, width, height) half extents
         "wall": 0.015,                           # thickness of the door and of the floor above the table
         "side_wall": 0.03,                       # thickness of the top, back and side walls
         "floor_sink": 0.03,                      # the floor slab reaches this far into the table (so
                                                  # what is pressed into it is pushed back up)
         "placement_damping": 20000.0,            # the oven's placement joints (arms' links shove it)
-        "door_range": 1.6,                       # hinge range: 0 = open (flat), + closes
-        "door_damping": 1.0,
+        "door_gap": 0.003,                       # between the shut door's inner face and the opening
+        "door_range": float(np.pi / 2),          # hinge range: 0 = shut (upright), + opens; flat at the limit
+        "door_damping": 0.3,
+        "fin_half_size": (0.02, 0.008, 0.02),    # the door's handle fin (door normal, across, up)
+        "fin_y": -0.185,                         # its centre across the door (oven y; the right arm's side)
         "front_x": (0.25, 0.29), "front_y": (-0.03, 0.03), "yaw_jitter": 0.1,
         # tray (tray frame: origin at the base's centre)
-        "base_half_size": (0.08, 0.14, 0.006),
-        "handle_half_size": (0.05, 0.01, 0.018),
-        "handle_y": 0.125,                       # handle bars at +-handle_y
-        "handle_x": 0.12,                        # handle centres, tray frame x (bars stick out +x)
+        "base_half_size": (0.08, 0.125, 0.006),
+        "handle_half_size": (0.05, 0.008, 0.018),
+        "handle_y": 0.11,                        # handle plates at +-handle_y
+        "handle_x": 0.032,                       # handle centres, tray frame x (fronts 2 mm past the base)
         "handle_lift": 0.003,                    # handle bottoms this far above the base's bottom
-        "front_gap": 0.005,                      # tray base's front edge this far inside the opening
+        "front_gap": 0.012,                      # tray base's front edge this far inside the opening
         "tray_back": (0.0, 0.015), "tray_y": (-0.01, 0.01), "tray_yaw": (-0.04, 0.04),
         # success
         "out_margin": 0.08,                      # tray centre this far in front of the opening
         "rest_tolerance": 0.03,
-        # expert
-        "grasp_shift": 0.03,                     # grasp this far out along the handle from its centre
-                                                 # (nearer the oven the left wrist touched its top)
-        "grip_depth": 0.02,
-        "pregrasp_height": 0.1,
+        # expert: the door
+        "fin_pitch": 0.55,                       # approach tilted this far (rad) out of the vertical,
+                                                 # towards +x, on the shut door (less as it opens)
+        "fin_depth": 0.008,                      # TCP this far past the fin's centre along the approach
+        "approach_height": 0.08,                 # back along the approach before taking the fin
+        "swing": (0.55, 1.1),                    # door angles after the two swing keyframes
+        # expert: the tray
+        "grasp_pitch": 0.8,                      # approach from the front, this far (rad) below level
+        "grasp_in": 0.01,                        # TCP this far behind the handle's front ...
+        "grip_depth": 0.014,                     # ... and this far below its top
+        "pregrasp_back": 0.08,                   # back along the approach before the grasp
         "lift": 0.02,
-        "pull_to": 0.105,
+        "pull_to": 0.1,
         "release_gap": 0.005,
         "retreat": 0.1,
     }
@@ -118,6 +128,11 @@ class TakeOutTray(base.Task):
     """World z of the tray's origin resting on the oven floor."""
     return T + self.floor_top() + self.config["base_half_size"][2]
 
+  def door_length(self) -> float:
+    """The door's height when shut: 2 mm over the oven's top."""
+    c = self.config
+    return c["wall"] + 2 * c["inner_half_size"][2] + c["side_wall"] + 0.002
+
   def _handle_local(self):
     """Handle centres in the tray frame, right (-y) then left (+y)."""
     c = self.config
@@ -132,13 +147,17 @@ class TakeOutTray(base.Task):
     t = c["wall"]
     bx, by, bz = c["base_half_size"]
     hx, hy, hz = c["handle_half_size"]
-    if not (by + 0.01 < iy and c["handle_y"] + hy <= by and hx < c["handle_x"] < bx + hx
+    fx, fy, fz = c["fin_half_size"]
+    if not (by + 0.01 < iy and c["handle_y"] + hy <= by and c["handle_x"] - hx >= -bx
+            and c["handle_x"] + hx - bx - c["front_gap"] < 0.0 < c["door_gap"]
             and 2 * bx + c["front_gap"] + c["tray_back"][1] < 2 * ix):
       raise ValueError("take_out_tray: the tray does not fit the oven / its handles")
     w, sink = c["side_wall"], c["floor_sink"]
     ox = -ix                                   # inner volume's centre x (oven frame)
     oz = t + iz
     full_x, full_y = ix + w / 2, iy + w        # half extents of the floor / top slabs
+    if not abs(c["fin_y"]) + fy < full_y:
+      raise ValueError("take_out_tray: the door's fin is off the door")
     slabs = [
         ("floor", (ox - w / 2, 0.0, (t - sink) / 2), (full_x, full_y, (t + sink) / 2)),
         ("top", (ox - w / 2, 0.0, t + 2 * iz + w / 2), (full_x, full_y, w / 2)),
@@ -150,24 +169,29 @@ class TakeOutTray(base.Task):
         f'<geom name="oven_{n}" class="furniture" {OVEN_COLLISION} type="box" '
         f'pos="{p[0]:g} {p[1]:g} {p[2]:g}" size="{s[0]:g} {s[1]:g} {s[2]:g}" mass="5" {OVEN_RGBA}/>'
         for n, p, s in slabs)
-    door_len = 2 * iz + t + w                  # closed, it would cover the opening
+    door_len = self.door_length()
     handles = "\n".join(
         f'<geom name="tray_handle_{n}" class="object" type="box" size="{hx:g} {hy:g} {hz:g}" '
         f'pos="{c["handle_x"]:g} {s * c["handle_y"]:g} {-bz + c["handle_lift"] + hz:g}" {HANDLE_RGBA}/>'
         for n, s in (("r", -1), ("l", 1)))
     tray_x = -c["front_gap"] - bx
+    # The door's frame: origin on the hinge axis, at its outer bottom edge (so that, shut, its weight
+    # keeps it shut against the limit, and, open, it falls flat onto its limit); shut, its x is the
+    # oven's x and its z points up along the door.
     body = f"""
     <body name="oven" pos="0 0 {T}">
       {_arm_frame.placement_joints("oven", c["placement_damping"])}
       {slab_xml}
-      <body name="oven_door" pos="0 0 {t / 2:g}">
-        <joint name="oven_door_hinge" type="hinge" axis="0 -1 0" range="0 {c['door_range']:g}"
+      <body name="oven_door" pos="{c['door_gap'] + t:g} 0 0">
+        <joint name="oven_door_hinge" type="hinge" axis="0 1 0" range="0 {c['door_range']:g}"
                damping="{c['door_damping']:g}" armature="0.01"/>
-        <geom name="oven_door_geom" class="furniture" {OVEN_COLLISION} type="box" pos="{door_len / 2:g} 0 0"
-              size="{door_len / 2:g} {full_y:g} {t / 2:g}" mass="0.5" {DOOR_RGBA}/>
-        <geom name="oven_door_bar" class="visual" type="capsule" size="0.008"
-              fromto="{door_len - 0.02:g} {-iy + 0.03:g} {-t / 2 - 0.012:g} {door_len - 0.02:g} {iy - 0.03:g} {-t / 2 - 0.012:g}"
-              {HANDLE_RGBA}/>
+        <geom name="oven_door_geom" class="furniture" {OVEN_COLLISION} type="box"
+              pos="{-t / 2:g} 0 {door_len / 2:g}" size="{t / 2:g} {full_y:g} {door_len / 2:g}" mass="0.5"
+              {DOOR_RGBA}/>
+        <body name="oven_door_handle" pos="{-fx:g} {c['fin_y']:g} {door_len + fz:g}">
+          <geom name="oven_door_fin" class="furniture" {OVEN_COLLISION} type="box"
+                size="{fx:g} {fy:g} {fz:g}" mass="0.05" {HANDLE_RGBA}/>
+        </body>
       </body>
     </body>
     <body name="tray" pos="{0.27 + tray_x:g} 0 {self.rest_height():g}">
@@ -175,16 +199,19 @@ class TakeOutTray(base.Task):
       <geom name="tray_base" class="object" type="box" size="{bx:g} {by:g} {bz:g}" {TRAY_RGBA}/>
       {handles}
     </body>"""
-    return scene_lib.TaskAssets(worldbody=body, graspable=("tray",))
+    return scene_lib.TaskAssets(worldbody=body, graspable=("tray", "oven_door_handle"))
 
   def bind(self, bound):
     super().bind(bound)
     self._oven = bound.body("oven")
+    self._door = bound.body("oven_door")
+    self._fin = bound.body("oven_door_handle")
     self._tray = bound.body("tray")
     self._tray_qpos = bound.free_qpos("tray")
     self._placement = _arm_frame.placement_qpos(bound, "oven")
     self._door_adr = bound.joint_qpos("oven_door_hinge")
     self._slot = bound.slot("tray")
+    self._tcp = jnp.asarray(bound.index.tcp_site)
 
   # ---------------------------------------------------------------------------------------------
   def initialize(self, rng, qpos, variation):
@@ -208,6 +235,10 @@ class TakeOutTray(base.Task):
     both = jnp.all(info["held"] == self._slot)
     return {"carried": info["task"]["carried"] | both}
 
+  def door_angle(self, data) -> jax.Array:
+    """The door's hinge angle: 0 shut, `door_range` open flat."""
+    return data.qpos[self._door_adr]
+
   def tray_in_oven_frame(self, data) -> jax.Array:
     """The tray's centre in the oven frame [3] (origin on the table under the opening's centre)."""
     return data.xmat[self._oven].T @ (data.xpos[self._tray] - data.xpos[self._oven])
@@ -224,28 +255,53 @@ class TakeOutTray(base.Task):
   # ---------------------------------------------------------------------------------------------
   def expert_action(self, data, info, k):
     c = self.config
+    tcp = data.site_xpos[self._tcp]
+    tcp_rot = data.site_xmat[self._tcp].reshape(2, 3, 3)
+    hold_quat = jax.vmap(robot.mat_to_quat)(tcp_rot)
+    oven_rot = data.xmat[self._oven].reshape(3, 3)
+    ex, ey, ez = oven_rot[:, 0], oven_rot[:, 1], oven_rot[:, 2]
+
+    # Right arm, the door: the fin taken with the fingers across it (along the hinge axis), the
+    # approach in the plane of the door's swing, tilted out of the vertical by fin_pitch - angle;
+    # then swung open along its arc about the hinge (closed loop: from the angle reached).
+    angle = self.door_angle(data)
+    tilt = c["fin_pitch"] - angle
+    fin_approach = jnp.sin(tilt) * ex - jnp.cos(tilt) * ez
+    fin_quat = _arm_frame.frame_quat(fin_approach, -ey)
+    fin = data.xpos[self._fin] + c["fin_depth"] * fin_approach
+    goal = jnp.asarray(c["swing"])[jnp.clip(k - 2, 0, 1)]
+    swung, swung_quat = _arm_frame.swing(data.xpos[self._door], _arm_frame.axis_rotation(ey, goal - angle),
+                                         tcp[0], tcp_rot[0])
+
+    # Both arms, the tray: from the front, pitched grasp_pitch below level, fingers across the
+    # handle plates (along the oven's y).
     hz = c["handle_half_size"][2]
-    tray, rot = data.xpos[self._tray], data.xmat[self._tray]
-    shift = jnp.array([c["grasp_shift"], 0.0, hz - c["grip_depth"]])
-    grasp = tray[None] + (self._handle_local() + shift) @ rot.T                # [2, 3] world
-    oven_rot = data.xmat[self._oven]
-    out_dir = oven_rot[:, 0]                                                    # oven's +x
-    yaw = jnp.arctan2(out_dir[1], out_dir[0])
-    # Fingers across the handle bars (along the oven's y): TCP x along the oven's x, the half turn
-    # that keeps each wrist near its home yaw (as lift_tray).
-    quat = jnp.stack([base.top_down_quat(yaw), base.top_down_quat(yaw + jnp.pi)])
-    tcp = data.site_xpos[jnp.asarray(self.bound.index.tcp_site)]
+    tray, rot = data.xpos[self._tray], data.xmat[self._tray].reshape(3, 3)
+    corner = jnp.array([c["handle_half_size"][0] - c["grasp_in"], 0.0, hz - c["grip_depth"]])
+    grasp = tray[None] + (self._handle_local() + corner) @ rot.T                # [2, 3] world
+    pitch = c["grasp_pitch"]
+    approach = -jnp.cos(pitch) * ex - jnp.sin(pitch) * ez
+    tray_quat = jnp.stack([_arm_frame.frame_quat(approach, -ey), _arm_frame.frame_quat(approach, ey)])
+    pregrasp = grasp - c["pregrasp_back"] * approach
     # Carrying: move both TCPs by the tray's remaining displacement to its keyframe goal.
     local = self.tray_in_oven_frame(data)
-    goal_x = jnp.where(k == 3, 0.5 * (local[0] + c["pull_to"]), c["pull_to"])
-    goal_z = jnp.where(k <= 4, self.rest_height() + c["lift"], self.rest_height() + c["release_gap"])
-    goal = data.xpos[self._oven] + oven_rot @ jnp.array([goal_x, 0.0, 0.0])
-    goal = goal.at[2].set(goal_z)
-    carry = tcp + (goal - tray)[None]
-    target = jnp.select(
-        [k == 0, k <= 2, k <= 5, k == 6],
-        [grasp.at[:, 2].add(c["pregrasp_height"]), grasp, carry, tcp],
-        tcp.at[:, 2].add(c["retreat"]))
-    grip = jnp.full(2, jnp.where((k <= 1) | (k >= 6), 1.0, 0.0))
+    goal_x = jnp.where(k == 7, 0.5 * (local[0] + c["pull_to"]), c["pull_to"])
+    goal_z = jnp.where(k <= 8, self.rest_height() + c["lift"], self.rest_height() + c["release_gap"])
+    goal_pos = data.xpos[self._oven] + oven_rot @ jnp.array([goal_x, 0.0, 0.0])
+    goal_pos = goal_pos.at[2].set(goal_z)
+    carry = tcp + (goal_pos - tray)[None]
+
+    door_pos = jnp.select([k == 0, k == 1, k <= 3], [fin - c["approach_height"] * fin_approach, fin, swung],
+                          tcp[0])
+    door_quat = jnp.select([k <= 1, k <= 3], [fin_quat, swung_quat], hold_quat[0])
+    early = k <= 4                               # the door phase: the left arm holds still
+    pos_door = jnp.stack([door_pos, tcp[1]])
+    quat_door = jnp.stack([door_quat, hold_quat[1]])
+    pos_tray = jnp.select([k == 5, k == 6, k <= 9, k == 10], [pregrasp, grasp, carry, tcp],
+                          tcp.at[:, 2].add(c["retreat"]))
+    target = jnp.where(early, pos_door, pos_tray)
+    quat = jnp.where(early, quat_door, tray_quat)
+    grip_r = jnp.where((k == 0) | (k == 4) | (k == 5) | (k >= 10), 1.0, 0.0)
+    grip_l = jnp.where((k <= 5) | (k >= 10), 1.0, 0.0)
     ignore = jnp.ones(2)
-    return controller_lib.make_action(target, quat, grip, ignore)
+    return controller_lib.make_action(target, quat, jnp.stack([grip_r, grip_l]), ignore)

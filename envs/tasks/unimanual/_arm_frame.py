@@ -116,6 +116,18 @@ def rotz(angle):
   return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def axis_rotation(axis, angle):
+  """Rotation matrix by `angle` about the unit vector `axis` (Rodrigues)."""
+  k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+  return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * k @ k
+
+
+def swing(pivot, turn, pos, rot):
+  """A hand holding a hinged part (a door's handle) carried along the part's arc: its pose (pos [3],
+  rot [3, 3]) turned by the rotation `turn` about a hinge through `pivot`. Returns (pos, quat)."""
+  return pivot + turn @ (pos - pivot), robot.mat_to_quat(turn @ rot)
+
+
 def frame_quat(approach, finger):
   """Gripper orientation (wxyz) with TCP z along `approach` and the finger axis (TCP y) along
   `finger` (made orthogonal to the approach)."""
