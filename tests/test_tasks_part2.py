@@ -1,7 +1,7 @@
 """Bimanual tasks of part 2 (issue 9): pick_plate, pick_laptop (pick_plate's expert on a hinged
 laptop), bimanual_sweep_to_dustpan (the unimanual sweep with a dustpan the other arm holds),
-put_in_fridge (a hinged door, then a bottle), take_out_tray (an oven whose door starts open) and
-straighten_rope (a chain of free capsules tied by connect equalities).
+put_in_fridge (a hinged door, then a bottle), take_out_tray (an oven whose shut door the right arm
+opens first, then both arms take the tray out) and straighten_rope (a chain of free capsules tied by connect equalities).
 Success conditions on hand-set states, the fixtures at rest, random placement, and scripted-expert /
 no-op / random-keyframe episodes with physical plausibility checks.
 
@@ -75,7 +75,9 @@ CONNECT_TOL = 0.005        # straighten_rope: a segment's start this close to th
 # keyframes; the same seed gave under 5 mm on another machine's CPU), so a looser bound for any one
 # keyframe (under the 4 cm segment length: no connect comes apart) and CONNECT_TOL again at the end.
 RANDOM_CONNECT_TOL = 0.035
-OVEN_DOOR_TOL = 0.02       # take_out_tray: the door stays at its open limit (rad) in the expert's states
+OVEN_DOOR_TOL = 0.02       # take_out_tray: the door's hinge (rad) is this close to shut (0) at reset, and
+                           # to its open limit once the expert has opened it ...
+OVEN_OPEN_AFTER = 5        # ... i.e. after its keyframe 5 (keyframes 0-4 open the door, see take_out_tray)
 
 
 @pytest.fixture(scope="module", params=sorted(TASKS))
@@ -248,7 +250,8 @@ def test_tray_success_needs_it_out_low_carried_and_both_grippers_empty(runner):
 
   def ok(local_x, z=rest, held=(-1, -1), local_y=0.0, tray_yaw=0.0, carried=True):
     xy = front + np.array([c * local_x - s * local_y, s * local_x + c * local_y])
-    edits = {**_placed(env, "oven", front, yaw), tray: [*xy, z, *_quat_z(yaw + tray_yaw)]}
+    edits = {**_placed(env, "oven", front, yaw), tray: [*xy, z, *_quat_z(yaw + tray_yaw)],
+             bound.joint_qpos("oven_door_hinge"): task.config["door_range"]}        # the door open
     return bool(task.success(_hand_set(env, edits), _info(held, {"carried": jnp.asarray(carried)})))
 
   out = task.config["pull_to"]
@@ -363,23 +366,37 @@ def test_fridge_door_shut_covers_the_opening_and_stays_where_it_is_left():
   assert abs(d.qpos[jnt.qposadr[0]] - 1.0) < 0.01, d.qpos[jnt.qposadr[0]]
 
 
-def test_oven_door_and_tray_at_rest():
-  """The door is hinged at the opening's bottom edge, limited, damped, no spring, and lies open at
-  its limit with its top face level with the oven floor; the tray stands on the floor inside the
-  inner volume, touching nothing else, and neither moves over 2 s of physics with the arms at home."""
+def _oven_extent(d, m, geom):
+  """(low, high) [3] of a box geom's extent in the oven frame (axis-aligned bounds)."""
+  R = d.body("oven").xmat.reshape(3, 3)
+  centre = R.T @ (d.geom(geom).xpos - d.body("oven").xpos)
+  half = np.abs(R.T @ d.geom(geom).xmat.reshape(3, 3)) @ m.geom(geom).size
+  return centre - half, centre + half
+
+
+def test_oven_door_shut_at_rest_and_falls_open_flat():
+  """The door is hinged at the opening's bottom edge, limited to [0 = shut, pi/2 = open flat], damped,
+  no spring. At reset it is shut and covers the opening, the whole tray (handles too) stands behind it
+  on the oven floor inside the inner volume, touching nothing but the oven, and neither moves over 2 s
+  of physics with the arms at home (the door's weight keeps it shut). Opened a little by hand, it
+  falls open onto its limit, its top face level with the oven floor (where the tray is pulled out)."""
   env = envs.load("take_out_tray", render=False)
   m, task = env.mj_model, env.task
   jnt = m.joint("oven_door_hinge")
-  assert jnt.limited and jnt.range[0] == 0.0 and jnt.range[1] > 1.5
+  assert jnt.limited and jnt.range[0] == 0.0 and jnt.range[1] == pytest.approx(np.pi / 2, abs=1e-6)
   assert jnt.damping[0] > 0 and jnt.stiffness[0] == 0
   d = _rest_state(env, seed=1)
-  door, floor = d.geom("oven_door_geom"), d.geom("oven_floor")
-  np.testing.assert_allclose(door.xpos[2] + m.geom("oven_door_geom").size[2],
-                             floor.xpos[2] + m.geom("oven_floor").size[2], atol=1e-6)
-  local = d.body("oven").xmat.reshape(3, 3).T @ (d.body("tray").xpos - d.body("oven").xpos)
-  ix, iy, _ = task.config["inner_half_size"]
-  bx, by, _ = task.config["base_half_size"]
-  assert -2 * ix + bx < local[0] < -bx and abs(local[1]) + by < iy, local
+  assert d.qpos[jnt.qposadr[0]] == 0.0
+  ix, iy, iz = task.config["inner_half_size"]
+  floor_top = task.floor_top()
+  low, high = _oven_extent(d, m, "oven_door_geom")
+  assert 0.0 < low[0] < 0.01, "the shut door's inner face is just in front of the opening"
+  assert low[1] <= -iy and high[1] >= iy, "across the opening's width"
+  assert low[2] <= floor_top and high[2] >= floor_top + 2 * iz, "over the opening's height"
+  for geom in ("tray_base", "tray_handle_r", "tray_handle_l"):
+    tray_low, tray_high = _oven_extent(d, m, geom)
+    assert tray_high[0] < low[0] - 0.002, f"{geom} reaches the shut door"
+    assert tray_low[0] > -2 * ix and tray_low[1] > -iy and tray_high[1] < iy, f"{geom} leaves the oven"
   np.testing.assert_allclose(d.body("tray").xpos[2], task.rest_height(), atol=1e-6)
   tray = m.body("tray").id
   touching = {m.geom_bodyid[g] for c in d.contact[:d.ncon] for g in (c.geom1, c.geom2)}
@@ -388,7 +405,14 @@ def test_oven_door_and_tray_at_rest():
   for _ in range(400):
     mujoco.mj_step(m, d)
   assert np.linalg.norm(d.body("tray").xpos - start) < 1e-3
-  assert abs(d.qpos[jnt.qposadr[0]]) < 0.005, "the door left its open limit"
+  assert abs(d.qpos[jnt.qposadr[0]]) < 0.005, "the door left its shut limit"
+  d.qpos[jnt.qposadr[0]] = 0.3
+  for _ in range(400):
+    mujoco.mj_step(m, d)
+  assert abs(d.qpos[jnt.qposadr[0]] - jnt.range[1]) < 0.005, d.qpos[jnt.qposadr[0]]
+  low, high = _oven_extent(d, m, "oven_door_geom")
+  np.testing.assert_allclose(high[2], floor_top, atol=1e-3)
+  assert low[0] > 0.0, "open, the door lies in front of the opening"
 
 
 def test_needs_the_tilt(runner):
@@ -532,7 +556,7 @@ def test_initial_states_never_succeed_and_are_random(runner):
 
 def test_fixtures_start_turned_differently_and_closed_as_built(runner):
   """put_in_fridge: the fridge's yaw is random, its door shut, the bottle standing; take_out_tray:
-  the oven's yaw is random, the tray resting on the oven's floor."""
+  the oven's yaw is random, its door shut, the tray resting on the oven's floor."""
   env = runner.env
   fixture = {"put_in_fridge": "fridge", "take_out_tray": "oven"}.get(env.name)
   if fixture is None:
@@ -547,6 +571,7 @@ def test_fixtures_start_turned_differently_and_closed_as_built(runner):
   else:
     z = np.asarray(state.data.xpos[:, bound.body("tray"), 2])
     np.testing.assert_allclose(z, env.task.rest_height(), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(state.data.qpos[:, bound.joint_qpos("oven_door_hinge")]), 0.0)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -576,9 +601,13 @@ def test_expert(runner):
   if env.name == "put_in_fridge":                     # the right arm opened the door wide
     hinge = np.asarray(state.data.qpos[:, bound.joint_qpos("fridge_hinge")])
     assert (hinge > FRIDGE_OPEN_ANGLE).all(), f"door angles at the end: {hinge}"
-  if env.name == "take_out_tray":
-    door = np.abs(states[:, bound.joint_qpos("oven_door_hinge")])
-    assert door.max() < OVEN_DOOR_TOL, f"the door moved by {door.max():.3f} rad"
+  if env.name == "take_out_tray":                     # shut at reset, then opened flat by the right arm
+    door_adr = bound.joint_qpos("oven_door_hinge")
+    shut = np.abs(trace["before"][0][:, door_adr])
+    assert shut.max() < OVEN_DOOR_TOL, f"the door starts {shut.max():.3f} rad open"
+    opened = trace["after"][OVEN_OPEN_AFTER:][trace["running"][OVEN_OPEN_AFTER:]][:, door_adr]
+    assert opened.size and (np.abs(opened - env.task.config["door_range"]) < OVEN_DOOR_TOL).all(), (
+        f"door angles after the opening keyframes: {opened}")
     placement = list(placement_qpos(bound, "oven"))
     shove = np.abs(trace["after"][:, :, placement] - trace["before"][:1, :, placement]).max()
     assert shove < 0.002, f"the oven was shoved by {shove:.4f} (m or rad)"

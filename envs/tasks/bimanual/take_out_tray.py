@@ -2,21 +2,26 @@
 
 Scene: an oven on the table between the arms (a fixture on placement joints, see _arm_frame), its
 opening facing +x (towards the front camera). The oven is a box of furniture slabs (floor, top, back
-wall, two side walls) around an inner volume `inner_half_size`; its door is hinged at the opening's
-bottom edge (axis across the opening, damped, limited to [0, `door_range`], no spring) and starts
-OPEN: it lies flat in front of the oven at its limit, its top face level with the oven's floor (a
-lowered oven door). The expert does not open the door: it starts open (a simplification of RLBench2's
-task, where the door is opened first).
+wall, two side walls) around an inner volume `inner_half_size`; its door is hinged along the
+opening's bottom edge (the hinge axis at the door's outer bottom edge on the table top, across the
+opening; damped, no spring, limited to [0, `door_range` = pi/2]) and starts SHUT: at 0 it stands
+upright `door_gap` in front of the opening and covers it. Its weight keeps it shut (its centre of
+mass is inward of the hinge up to ~0.08 rad open); opened further it falls open onto its limit,
+where it lies flat in front of the oven with its top face level with the oven's floor (a lowered
+oven door). A handle fin (`oven_door_handle`, a graspable box body fixed to the door) stands on the
+door's top edge at the right arm's side (`fin_y`), overhanging the oven's top slab.
 
-The tray (one free, graspable body) stands on the oven's floor: a flat base and two handle bars at
-its front corners (at +-y, bars along x) that stick out of the opening over the open door, outside
-the oven, so that both grippers reach them from above with no part of the hands inside the oven.
+The tray (one free, graspable body) stands on the oven's floor, wholly behind the shut door: a flat
+base and two upright handle plates at its front corners (at +-`handle_y`, plates along x), their
+fronts `front_gap` - 2 mm inside the opening, so that once the door is open each gripper takes one
+from the front, fingers across the plate, with only its fingertips inside the oven.
 
-The oven's slabs and door collide with objects and grippers like furniture, and also with the arms'
-links (the table does not): with links passing through its thin walls, random keyframes shoved the
-tray 2-3 cm deep into them (2026-12-17). The floor slab reaches 3 cm into the table, so what is pushed
-into the floor is pushed back up, not through it. The scene runs 8 Newton iterations (`scene_defaults`,
-as lift_tray): with 3, a random keyframe launched the tray to z = 3.3 m (test seed 3, 2026-12-17).
+The oven's slabs, door and fin collide with objects and grippers like furniture, and also with the
+arms' links (the table does not): with links passing through its thin walls, random keyframes shoved
+the tray 2-3 cm deep into them (2026-12-17). The floor slab reaches 3 cm into the table, so what is
+pushed into the floor is pushed back up, not through it. The scene runs 8 Newton iterations
+(`scene_defaults`, as lift_tray): with 3, a random keyframe launched the tray to z = 3.3 m (test seed
+3, 2026-12-17).
 
 Placement: the oven's front centre jitters in x, y (`front_x`, `front_y`) and its yaw by +-
 `yaw_jitter`; the tray jitters inside the oven (`tray_back`, `tray_y`, `tray_yaw`, oven frame).
@@ -28,18 +33,34 @@ resting height on the oven floor / open door, and above the table top: not carri
 floor); and neither gripper holds anything (info["held"] == -1 for both arms). Beyond REFERENCE, the
 tray must have been carried: both grippers held it at once after some keyframe (task state
 `carried`, latched by `update`), so a tray knocked out of the oven by a swinging arm does not count
-(random keyframes did that in 1 of 8 test episodes, 2026-12-17).
+(random keyframes did that in 1 of 8 test episodes, 2026-12-17). The door is not checked: a tray out
+of the oven got past it.
 
-Expert keyframes (from the current state):
-  0. both arms, straight joint paths from home (as lift_tray), `pregrasp_height` above their handles,
-     open, fingers across the handle (TCP x along the oven's x axis);
-  1. straight down: TCP `grip_depth` below the handle's top;
-  2. close both grippers (both welds attach to the tray);
-  3. lift the tray by `lift` and pull it half way out along the oven's +x axis;
-  4. pull on until the tray's centre is `pull_to` in front of the opening (oven frame);
-  5. lower it to `release_gap` above its resting height (over the open door);
-  6. open both grippers (the welds release; the tray drops onto the door);
-  7. both arms straight up by `retreat`.
+Expert keyframes (from the current state; the left arm holds still until keyframe 5):
+  0. right: open, `approach_height` back along the approach from the fin: fingers across the fin
+     (along the hinge axis), the approach in the door's plane of swing, tilted `fin_pitch` out of the
+     vertical towards +x (over the oven's top);
+  1. right: onto the fin (TCP `fin_depth` past its centre) and close (the weld attaches the fin, i.e.
+     the door, to the hand);
+  2-3. right: swings the door open along its arc, the hand's pose turned about the hinge axis
+     (_arm_frame.swing, as put_in_fridge), to the angles in `swing` (closed loop: from the angle
+     reached);
+  4. right: opens where it is: the door, past its balance, falls open onto its limit (in ~0.35 s);
+  5. both: open, `pregrasp_back` back along the approach from their tray grasps: from the front,
+     pitched `grasp_pitch` below level, fingers across the handle plates (along the oven's y), TCP
+     `grasp_in` behind a plate's front and `grip_depth` below its top;
+  6. both: into the grasps and close (both welds attach to the tray);
+  7. lift the tray by `lift` and pull it half way out along the oven's +x axis;
+  8. pull on until the tray's centre is `pull_to` in front of the opening (oven frame);
+  9. lower it to `release_gap` above its resting height (over the open door);
+  10. open both grippers (the welds release; the tray drops onto the door);
+  11. both arms straight up by `retreat`.
+
+Measured (CPU MJX, 2026-12-18; the expert under jit + scan over a vmapped env.step, every keyframe's
+state replayed in C MuJoCo): 16/16 episodes succeed (seeds 0-15), all after keyframe 10; the door is
+shut (0.000) until the swing, at 0.55 / 1.10 rad after keyframes 2 / 3, 1.26 after the release and at
+its open limit (1.572) from keyframe 5 on; IK position error at most 1 mm; the deepest overlap of
+any two geoms in a keyframe state 0.4 mm (a right fingertip on a tray handle plate).
 """
 from __future__ import annotations
 
