@@ -97,7 +97,7 @@ class TakeOutTray(base.Task):
   def default_config(cls):
     return {
         # oven (oven frame: origin on the table top under the opening's centre, x out of the opening)
-        "inner_half_size": (0.10, 0.21, 0.07),   # inner volume (depth, width, height) half extents
+        "inner_half_size": (0.10, 0.23, 0.07),   # inner volume (depth, width, height) half extents
         "wall": 0.015,                           # thickness of the door and of the floor above the table
         "side_wall": 0.03,                       # thickness of the top, back and side walls
         "floor_sink": 0.03,                      # the floor slab reaches this far into the table (so
