@@ -204,7 +204,7 @@ class TakeOutTray(base.Task):
       {_arm_frame.placement_joints("oven", c["placement_damping"])}
       {slab_xml}
       <body name="oven_door" pos="{c['door_gap'] + t:g} 0 0">
-        <joint name="oven_door_hinge" type="hinge" axis="0 1 0" range="0 {c['door_range']:g}"
+        <joint name="oven_door_hinge" type="hinge" axis="0 1 0" range="0 {c['door_range']:.9g}"
                damping="{c['door_damping']:g}" armature="0.01"/>
         <geom name="oven_door_geom" class="furniture" {OVEN_COLLISION} type="box"
               pos="{-t / 2:g} 0 {door_len / 2:g}" size="{t / 2:g} {full_y:g} {door_len / 2:g}" mass="0.5"
