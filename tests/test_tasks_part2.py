@@ -29,6 +29,7 @@ from envs import robot
 from envs import rollout
 from envs import scene as scene_lib
 from envs.tasks.bimanual import put_in_fridge as fridge_lib
+from envs.tasks.bimanual import take_out_tray as tray_lib
 from envs.tasks.unimanual._arm_frame import placement_qpos
 from test_tasks_sync import check_states as sync_check_states
 from test_tasks_sync import (BATCH, FLOOR_IMPACT_TOL, _all_states, _hand_set, _info,
@@ -80,7 +81,7 @@ CONNECT_TOL = 0.005        # straighten_rope: a segment's start this close to th
 RANDOM_CONNECT_TOL = 0.035
 OVEN_DOOR_TOL = 0.02       # take_out_tray: the door's hinge (rad) is this close to shut (0) at reset, and
                            # to its open limit once the expert has opened it ...
-OVEN_OPEN_AFTER = 5        # ... i.e. after its keyframe 5 (keyframes 0-4 open the door, see take_out_tray)
+OVEN_OPEN_AFTER = tray_lib.DOOR_KEYFRAMES   # ... i.e. from the state after its first tray keyframe on
 
 
 @pytest.fixture(scope="module", params=sorted(TASKS))

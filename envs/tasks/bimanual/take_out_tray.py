@@ -36,31 +36,34 @@ tray must have been carried: both grippers held it at once after some keyframe (
 (random keyframes did that in 1 of 8 test episodes, 2026-12-17). The door is not checked: a tray out
 of the oven got past it.
 
-Expert keyframes (from the current state; the left arm holds still until keyframe 5):
+Expert keyframes (from the current state; the left arm holds still until keyframe 6):
   0. right: open, `approach_height` back along the approach from the fin: fingers across the fin
      (along the hinge axis), the approach in the door's plane of swing, tilted `fin_pitch` out of the
      vertical towards +x (over the oven's top);
   1. right: onto the fin (TCP `fin_depth` past its centre) and close (the weld attaches the fin, i.e.
      the door, to the hand);
-  2-3. right: swings the door open along its arc, the hand's pose turned about the hinge axis
+  2-4. right: swings the door open along its arc, the hand's pose turned about the hinge axis
      (_arm_frame.swing, as put_in_fridge), to the angles in `swing` (closed loop: from the angle
      reached);
-  4. right: opens where it is: the door, past its balance, falls open onto its limit (in ~0.35 s);
-  5. both: open, `pregrasp_back` back along the approach from their tray grasps: from the front,
+  5. right: opens where it is: the door, past its balance, falls open onto its limit (in ~0.35 s);
+  6. both: open, `pregrasp_back` back along the approach from their tray grasps: from the front,
      pitched `grasp_pitch` below level, fingers across the handle plates (along the oven's y), TCP
      `grasp_in` behind a plate's front and `grip_depth` below its top;
-  6. both: into the grasps and close (both welds attach to the tray);
-  7. lift the tray by `lift` and pull it half way out along the oven's +x axis;
-  8. pull on until the tray's centre is `pull_to` in front of the opening (oven frame);
-  9. lower it to `release_gap` above its resting height (over the open door);
-  10. open both grippers (the welds release; the tray drops onto the door);
-  11. both arms straight up by `retreat`.
+  7. both: into the grasps and close (both welds attach to the tray);
+  8. lift the tray by `lift` and pull it half way out along the oven's +x axis;
+  9. pull on until the tray's centre is `pull_to` in front of the opening (oven frame);
+  10. lower it to `release_gap` above its resting height (over the open door);
+  11. open both grippers (the welds release; the tray drops onto the door);
+  12. both arms straight up by `retreat`.
 
-Measured (CPU MJX, 2026-12-18; the expert under jit + scan over a vmapped env.step, every keyframe's
-state replayed in C MuJoCo): 16/16 episodes succeed (seeds 0-15), all after keyframe 10; the door is
-shut (0.000) until the swing, at 0.55 / 1.10 rad after keyframes 2 / 3, 1.26 after the release and at
-its open limit (1.572) from keyframe 5 on; IK position error at most 1 mm; the deepest overlap of
-any two geoms in a keyframe state 0.4 mm (a right fingertip on a tray handle plate).
+Measured (CPU MJX, 2026-12-18): the expert under jit + scan over a vmapped env.step, every
+keyframe's state replayed in C MuJoCo, 16/16 episodes succeed (demos.episode_keys seeds 0-15), all
+after keyframe 10; the door is shut (0.000) until the swing, at 0.55 / 1.10 rad after keyframes 2 / 3,
+1.26 after the release and at its open limit (1.572) from keyframe 5 on; IK position error at most
+1 mm; the deepest overlap of any two geoms in a keyframe state 0.4 mm (a right fingertip on a tray
+handle plate). With tests/test_tasks_part2.py's runner (seeds 0-3, 16 episodes): 16/16, every TCP
+within 1.0 mm of its keyframe target, the arms at least 21.9 mm apart along the planned paths, the
+oven shoved at most 1.6 mm (m or rad) on its placement joints.
 """
 from __future__ import annotations
 
@@ -84,13 +87,16 @@ HANDLE_RGBA = 'rgba="0.2 0.2 0.22 1"'
 # its walls (random keyframes wedged it 2-3 cm deep into the thin slabs, 2026-12-17).
 OVEN_COLLISION = (f'contype="{robot.TABLE}" conaffinity="'
                   f'{robot.OBJECT | robot.GRIPPER_R | robot.GRIPPER_L | robot.BODY_R | robot.BODY_L}"')
+SWING_STEPS = 3                  # the expert's door swing keyframes (len of config "swing")
+DOOR_KEYFRAMES = SWING_STEPS + 3  # approach, take the fin, swing, let go: then the tray's keyframes
+TRAY_KEYFRAMES = 7
 
 
 @base.register
 class TakeOutTray(base.Task):
   name = "take_out_tray"
   kind = "bimanual"
-  num_expert_steps = 12
+  num_expert_steps = DOOR_KEYFRAMES + TRAY_KEYFRAMES
   scene_defaults = {"solver_iterations": 8}
 
   @classmethod
@@ -125,7 +131,10 @@ class TakeOutTray(base.Task):
                                                  # towards +x, on the shut door (less as it opens)
         "fin_depth": 0.008,                      # TCP this far past the fin's centre along the approach
         "approach_height": 0.08,                 # back along the approach before taking the fin
-        "swing": (0.55, 1.1),                    # door angles after the two swing keyframes
+        "swing": (0.37, 0.74, 1.1),              # door angles after the swing keyframes (in steps
+                                                 # of 0.37: the straight joint paths between them
+                                                 # stray from the arc, and in steps of 0.55 the
+                                                 # door pulled the oven 1.5 mm aside)
         # expert: the tray
         "grasp_pitch": 0.8,                      # approach from the front, this far (rad) below level
         "grasp_in": 0.01,                        # TCP this far behind the handle's front ...
@@ -179,6 +188,8 @@ class TakeOutTray(base.Task):
     full_x, full_y = ix + w / 2, iy + w        # half extents of the floor / top slabs
     if not abs(c["fin_y"]) + fy < full_y:
       raise ValueError("take_out_tray: the door's fin is off the door")
+    if len(c["swing"]) != SWING_STEPS:
+      raise ValueError(f"take_out_tray: config swing needs {SWING_STEPS} angles, got {c['swing']}")
     slabs = [
         ("floor", (ox - w / 2, 0.0, (t - sink) / 2), (full_x, full_y, (t + sink) / 2)),
         ("top", (ox - w / 2, 0.0, t + 2 * iz + w / 2), (full_x, full_y, w / 2)),
@@ -290,7 +301,7 @@ class TakeOutTray(base.Task):
     fin_approach = jnp.sin(tilt) * ex - jnp.cos(tilt) * ez
     fin_quat = _arm_frame.frame_quat(fin_approach, -ey)
     fin = data.xpos[self._fin] + c["fin_depth"] * fin_approach
-    goal = jnp.asarray(c["swing"])[jnp.clip(k - 2, 0, 1)]
+    goal = jnp.asarray(c["swing"])[jnp.clip(k - 2, 0, SWING_STEPS - 1)]
     swung, swung_quat = _arm_frame.swing(data.xpos[self._door], _arm_frame.axis_rotation(ey, goal - angle),
                                          tcp[0], tcp_rot[0])
 
@@ -305,24 +316,26 @@ class TakeOutTray(base.Task):
     tray_quat = jnp.stack([_arm_frame.frame_quat(approach, -ey), _arm_frame.frame_quat(approach, ey)])
     pregrasp = grasp - c["pregrasp_back"] * approach
     # Carrying: move both TCPs by the tray's remaining displacement to its keyframe goal.
+    j = k - DOOR_KEYFRAMES                       # the tray's keyframes, 0 .. TRAY_KEYFRAMES - 1
     local = self.tray_in_oven_frame(data)
-    goal_x = jnp.where(k == 7, 0.5 * (local[0] + c["pull_to"]), c["pull_to"])
-    goal_z = jnp.where(k <= 8, self.rest_height() + c["lift"], self.rest_height() + c["release_gap"])
+    goal_x = jnp.where(j == 2, 0.5 * (local[0] + c["pull_to"]), c["pull_to"])
+    goal_z = jnp.where(j <= 3, self.rest_height() + c["lift"], self.rest_height() + c["release_gap"])
     goal_pos = data.xpos[self._oven] + oven_rot @ jnp.array([goal_x, 0.0, 0.0])
     goal_pos = goal_pos.at[2].set(goal_z)
     carry = tcp + (goal_pos - tray)[None]
 
-    door_pos = jnp.select([k == 0, k == 1, k <= 3], [fin - c["approach_height"] * fin_approach, fin, swung],
-                          tcp[0])
-    door_quat = jnp.select([k <= 1, k <= 3], [fin_quat, swung_quat], hold_quat[0])
-    early = k <= 4                               # the door phase: the left arm holds still
+    last_swing = 1 + SWING_STEPS
+    door_pos = jnp.select([k == 0, k == 1, k <= last_swing],
+                          [fin - c["approach_height"] * fin_approach, fin, swung], tcp[0])
+    door_quat = jnp.select([k <= 1, k <= last_swing], [fin_quat, swung_quat], hold_quat[0])
+    early = j < 0                                # the door's keyframes: the left arm holds still
     pos_door = jnp.stack([door_pos, tcp[1]])
     quat_door = jnp.stack([door_quat, hold_quat[1]])
-    pos_tray = jnp.select([k == 5, k == 6, k <= 9, k == 10], [pregrasp, grasp, carry, tcp],
+    pos_tray = jnp.select([j == 0, j == 1, j <= 4, j == 5], [pregrasp, grasp, carry, tcp],
                           tcp.at[:, 2].add(c["retreat"]))
     target = jnp.where(early, pos_door, pos_tray)
     quat = jnp.where(early, quat_door, tray_quat)
-    grip_r = jnp.where((k == 0) | (k == 4) | (k == 5) | (k >= 10), 1.0, 0.0)
-    grip_l = jnp.where((k <= 5) | (k >= 10), 1.0, 0.0)
+    grip_r = jnp.where((k == 0) | (k == last_swing + 1) | (j == 0) | (j >= 5), 1.0, 0.0)
+    grip_l = jnp.where((j <= 0) | (j >= 5), 1.0, 0.0)
     ignore = jnp.ones(2)
     return controller_lib.make_action(target, quat, jnp.stack([grip_r, grip_l]), ignore)
