@@ -58,12 +58,13 @@ Expert keyframes (from the current state; the left arm holds still until keyfram
 
 Measured (CPU MJX, 2026-12-18): the expert under jit + scan over a vmapped env.step, every
 keyframe's state replayed in C MuJoCo, 16/16 episodes succeed (demos.episode_keys seeds 0-15), all
-after keyframe 10; the door is shut (0.000) until the swing, at 0.55 / 1.10 rad after keyframes 2 / 3,
-1.26 after the release and at its open limit (1.572) from keyframe 5 on; IK position error at most
-1 mm; the deepest overlap of any two geoms in a keyframe state 0.4 mm (a right fingertip on a tray
-handle plate). With tests/test_tasks_part2.py's runner (seeds 0-3, 16 episodes): 16/16, every TCP
-within 1.0 mm of its keyframe target, the arms at least 21.9 mm apart along the planned paths, the
-oven shoved at most 1.6 mm (m or rad) on its placement joints.
+after keyframe 11; the door is shut (0.000) until the swing, at 0.37 / 0.74 / 1.10 rad after
+keyframes 2 / 3 / 4, 1.26 after the release and at its open limit (1.572) from keyframe 6 on; IK
+position error at most 1 mm; the deepest overlap of any two geoms in a keyframe state 0.4 mm (a
+right fingertip on a tray handle plate). With tests/test_tasks_part2.py's runner (seeds 0-3, 16
+episodes): 16/16, every TCP within 0.6 mm of its keyframe target, the arms at least 21.9 mm apart
+along the planned paths, the oven shoved at most 1.0 mm (m or rad) on its placement joints (1.6 mm
+with two swing keyframes of 0.55 rad).
 """
 from __future__ import annotations
 
