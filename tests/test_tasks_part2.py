@@ -61,8 +61,10 @@ TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"
                            "expert_holds": (None, None), "still_joints": ("fridge_hinge",)},
          # Known, not fixed: a random hand that gets under the tray inside the oven presses it into the
          # oven's top slab (squeezed between a stiff position-servoed hand and the slab: 3.1 cm deep at
-         # seed 3, 2026-12-17, CPU); with the door shut and the oven 4 cm wider (2026-12-18) seed 3's
-         # random keyframes instead press a right finger 17.5 mm into the oven's back wall (CPU).
+         # seed 3, 2026-12-17, CPU); with the door shut and the oven 4 cm wider (2026-12-18, CPU) seed
+         # 3's random keyframes instead press a right finger into the oven's back-top corner (17.5 mm
+         # into the back wall, 13.8 mm into the top slab, keyframe 3 of episode 1, the door knocked
+         # open) and overlap nothing else by more than 5 mm.
          "take_out_tray": {"bodies": ("tray",), "placed": ("tray", "oven"),
                            "instruction": "take tray out of oven", "expert_holds": (None, None),
                            "still_joints": ("oven_door_hinge",),
