@@ -67,7 +67,7 @@ COLOURS = ("red", "green", "blue", "yellow")
 class DragStick(base.Task):
   name = "drag_stick"
   kind = "unimanual"
-  num_expert_steps = 10
+  num_expert_steps = 18             # 10, and room for two re-placements (4 keyframes each)
 
   @classmethod
   def default_config(cls):
@@ -103,6 +103,14 @@ class DragStick(base.Task):
         "touch_gap": 0.003,            # stick surface this far behind the cube after the approach
         "drag_step": 0.1,              # at most this far per dragging keyframe (slow: no overshoot)
         "settled": 0.012,
+        # re-placing (dragging keyframes): the stick is lifted and placed behind the cube again (like
+        # keyframes 2-5) once the cube is no longer ahead of it: on its far side from the target, off
+        # its ends, or more than `replace_turn` off the line to the target
+        "replace_turn": 0.35,          # rad
+        "place_tol": 0.04,             # stick centre this close to its place (and turned within
+        "place_yaw_tol": 0.2,          # this, rad) when lifted: go down
+        "touch_trigger": 0.02,         # stick surface this far behind the cube: bring it up first
+        "reach_weight": 5.0,           # rad per metre of the hand from the arm's base (re-placing)
     }
 
   def instructions(self):
@@ -158,6 +166,7 @@ class DragStick(base.Task):
     self._target_placement = [_arm_frame.placement_qpos(bound, f"target_{c}") for c in COLOURS]
     self._target_geom = jnp.array([bound.geom(f"target_{c}_geom") for c in COLOURS])
     self._tcp = int(bound.index.tcp_site[robot.ARMS.index(self.frame.arm)])
+    self._base = jnp.asarray(bound.index.base_pos)[robot.ARMS.index(self.frame.arm), :2]
 
   # ---------------------------------------------------------------------------------------------
   def initialize(self, rng, qpos, variation):
@@ -225,10 +234,14 @@ class DragStick(base.Task):
     tcp_rot = data.site_xmat[self._tcp].reshape(3, 3)
     hand_yaw = _arm_frame.yaw_of(tcp_rot)
     alt = _arm_frame.wrap(delta + jnp.pi)
-    cost = lambda d: jnp.abs(_arm_frame.wrap(hand_yaw + d - natural))
-    delta = jnp.where(cost(alt) < cost(delta), alt, delta)
-    rot = _arm_frame.rotz(delta)
     start = jnp.concatenate([cube[:2] - (behind + c["gap"]) * u, jnp.array([stick_z])])
+    cost = lambda d: jnp.abs(_arm_frame.wrap(hand_yaw + d - natural))
+    # (re-placing, k >= 6: also the hand's distance from the arm's base, `reach_weight` rad per metre:
+    # with the cube near the row's left end, the hand on the stick's left end did not get down)
+    hand_at = lambda d: start[:2] + (_arm_frame.rotz(d) @ (tcp - stick))[:2]
+    reach = lambda d: jnp.where(k >= 6, c["reach_weight"] * jnp.linalg.norm(hand_at(d) - self._base), 0.0)
+    delta = jnp.where(cost(alt) + reach(alt) < cost(delta) + reach(delta), alt, delta)
+    rot = _arm_frame.rotz(delta)
     place_pos = start + rot @ (tcp - stick)
     place_quat = robot.mat_to_quat(rot @ tcp_rot)
     lift = jnp.array([0.0, 0.0, c["hover"]])
@@ -239,19 +252,40 @@ class DragStick(base.Task):
     turn = jnp.where(jnp.abs(turn) > jnp.pi / 2, _arm_frame.wrap(turn + jnp.pi), turn)
     drag_rot = _arm_frame.rotz(jnp.clip(turn, -c["max_turn"], c["max_turn"]))
     along = jnp.clip(jnp.dot(cube[:2] - stick[:2], stick_x[:2]), -c["contact_range"], c["contact_range"])
+    # Where the cube is seen from the stick: `push` is the stick's normal on the target's side.
+    stick_dir = stick_x[:2] / jnp.maximum(jnp.linalg.norm(stick_x[:2]), 1e-6)
+    push = jnp.array([-stick_dir[1], stick_dir[0]])
+    push = jnp.where(jnp.dot(push, u) < 0, -push, push)
+    rel = cube[:2] - stick[:2]
+    ahead = jnp.dot(rel, push)                 # the cube's centre in front of the stick's axis
+    lost = ((ahead < r) | (jnp.abs(turn) > c["replace_turn"])
+            | (jnp.abs(jnp.dot(rel, stick_dir)) > c["stick_half_length"] - h))
+    far = ahead - behind > c["touch_trigger"]
+    lifted = stick[2] > stick_z + c["hover"] / 2
+    over = ((jnp.linalg.norm(stick[:2] - start[:2]) < c["place_tol"])
+            & (jnp.abs(_arm_frame.wrap(delta)) < c["place_yaw_tol"]))
     # (the first one only brings the stick up to the cube: struck at speed, the cube shot ahead)
-    advance = jnp.where(k == 5, -c["touch_gap"], jnp.minimum(dist, c["drag_step"]))
+    advance = jnp.where((k == 5) | far, -c["touch_gap"], jnp.minimum(dist, c["drag_step"]))
     contact = cube[:2] + (advance - behind) * u
     centre = jnp.concatenate([contact - along * (drag_rot @ stick_x)[:2], jnp.array([stick_z])])
     drag_pos = centre + drag_rot @ (tcp - stick)
     drag_quat = robot.mat_to_quat(drag_rot @ tcp_rot)
     tcp_quat = robot.mat_to_quat(tcp_rot)
 
+    up = tcp + jnp.array([0.0, 0.0, stick_z + c["hover"] - stick[2]])
+
     kk = jnp.clip(k, 0, self.num_expert_steps - 1)
-    pos = jnp.select([kk == 0, kk == 1, kk == 2, kk == 3, kk == 4],
-                     [above, grasp, tcp + jnp.array([0.0, 0.0, stick_z + c["hover"] - stick[2]]),
-                      place_pos + lift, place_pos], drag_pos)
-    quat = jnp.select([kk <= 1, kk == 2, kk <= 4], [down, tcp_quat, place_quat], drag_quat)
+    # Dragging keyframes (6 on): re-place when lost (lift; over the place; down; then, the stick
+    # `gap` behind the cube, `far` brings it up to the cube), else drag.
+    drag = kk >= 6
+    replace_up = drag & ~lifted & lost
+    replace_over = drag & lifted & ~over
+    replace_down = drag & lifted & over
+    pos = jnp.select([kk == 0, kk == 1, (kk == 2) | replace_up, (kk == 3) | replace_over,
+                      (kk == 4) | replace_down],
+                     [above, grasp, up, place_pos + lift, place_pos], drag_pos)
+    quat = jnp.select([kk <= 1, (kk == 2) | replace_up, (kk <= 4) | replace_over | replace_down],
+                      [down, tcp_quat, place_quat], drag_quat)
     grip = jnp.where(kk == 0, 1.0, 0.0)
     ignore = jnp.where(kk == 0, 0.0, 1.0)
     hold = (kk >= 5) & (dist < c["settled"])
