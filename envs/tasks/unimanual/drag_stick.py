@@ -14,7 +14,8 @@ Variations (4): which colour: red, green, blue, yellow.
 Success: the cube's centre lies within `success_half` of the named target's centre (in the target's
 frame) and the cube rests on the table. The cube on another target, or not all the way, fails.
 
-Expert (10 keyframes; from the current poses, like RLBench's waypoints):
+Expert (10 keyframes, and 4 more per re-placement; `num_expert_steps` 18; from the current poses,
+like RLBench's waypoints):
   0. above the stick's grasp point (`grasp_offset` from its centre, on the end nearer the arm's
      right), gripper open, top-down, fingers across the stick (lifted path);
   1. straight down (TCP `grasp_depth` below the stick's axis) and close: weld;
@@ -26,9 +27,18 @@ Expert (10 keyframes; from the current poses, like RLBench's waypoints):
      the cube away in 4 of 16 episodes);
   4. straight down to `clearance` above the table;
   5. up to the cube (`touch_gap`): struck at speed, the cube shot ahead;
-  6-9. drag, re-aimed every keyframe: the stick turns (at most `max_turn`) across the current line
+  6 on. drag, re-aimed every keyframe: the stick turns (at most `max_turn`) across the current line
      from the cube to the target and moves at most `drag_step` along it (one long drag overshot by
-     4-10 cm); hold still once the cube is within `settled` of the target's centre.
+     4-10 cm); hold still once the cube is within `settled` of the target's centre. Re-placement:
+     once the cube is no longer ahead of the stick (its centre not in front of the stick's axis on
+     the target's side, beyond an end, or the line more than `replace_turn` off the stick's normal:
+     it overshot, slid off or tipped), the keyframe lifts the stick straight up by `hover` (as 2),
+     the next ones take it over its new place (as 3; of the two turns, the one with the smaller
+     wrist cost plus `reach_weight` times the hand's distance from the arm's base) and down (as 4,
+     once the stick is within `place_tol` / `place_yaw_tol` of the place), and one with the stick
+     more than `touch_trigger` behind the cube brings it up to the cube (as 5). All of it is decided
+     from the current state (the stick's height tells a lifted stick), so it repeats while the
+     budget lasts.
 
 Measured (MJX on CPU, 2026-12-18): benchmarks/task_success, 32 seeds per variation: see
 benchmarks/RESULTS.md. Found on its episodes (each fix measured on the failing seeds and two
