@@ -48,10 +48,17 @@ episodes, < 1 mm in 7); the move to the placement at a hover of 0.15 m knocked t
 episodes; the stick, 26 cm beyond the grasp at its far end, likely swung into it; now 0.22 m); a cube
 tipped onto a side face was aimed at as if upright (its extent along the line now counts all three
 axes).
-Left (87f5571's task_success: expert 127/128, discretised 126/128): in all three failures the cube
-came within 3.5-6 cm of the target, then (tipped over in one) moved away from it over the next
-keyframes and stalled 8-9 cm off: the re-aimed drags, turning at most `max_turn`, do not get behind
-it again. To try: lift and re-place the stick (keyframes 3-5) when the cube is no longer ahead of it.
+At 87f5571 (expert 127/128, discretised 126/128) all three failures (found at 19bdc0c with the
+task_success episode keys: discretised blue seeds 5 and 10, expert red seed 28) went the same way: the
+cube came within 3.5-6 cm of the target, then (overshot past it, tipped over in one) moved away from it
+over the next keyframes and stalled 8-9 cm off: the re-aimed drags, turning at most `max_turn`, pushed
+it from the wrong side. Now re-placed (2026-12-18, MJX on CPU): those three succeed (13-14 keyframes);
+without the reach term one new failure (discretised blue seed 14: the cube near the row's left end,
+the hand on the stick's left end did not get down), with it 32/32 on a mixed set (those four, the
+discretised expert on the other colours seeds 0-6, the expert on blue seeds 0-6). Then
+`python -m benchmarks.task_success --tasks drag_stick --seeds 32 --batch-size 32 --compile-workers 1`:
+expert 128/128, discretised expert 128/128 (32/32 on every colour), no-op 0%, random 0%; bars met
+(2421 s, compile 63 s, beside two other MJX jobs).
 Before (2026-12-18, three seed sets, 20 per variation): 80/80 with this 190 g cube; with a 62 g cube
 it tipped over ahead of the stick: 43/48; with that cube and `max_turn` 0.3, `drag_step` 0.12: 12/16;
 a 7-keyframe expert with a lifted path for the placements and one re-placement: 9/16. Also measured
