@@ -59,6 +59,9 @@ discretised expert on the other colours seeds 0-6, the expert on blue seeds 0-6)
 `python -m benchmarks.task_success --tasks drag_stick --seeds 32 --batch-size 32 --compile-workers 1`:
 expert 128/128, discretised expert 128/128 (32/32 on every colour), no-op 0%, random 0%; bars met
 (2421 s, compile 63 s, beside two other MJX jobs).
+Left arm acting (the same code, jit + scan over vmapped env.step, keyframes replayed in C MuJoCo,
+demos.episode_keys seeds 0-7, the 4 colours twice): 8/8, IK position error at most 7 mm, deepest
+overlap 0.8 mm (the stick in the fingers).
 Before (2026-12-18, three seed sets, 20 per variation): 80/80 with this 190 g cube; with a 62 g cube
 it tipped over ahead of the stick: 43/48; with that cube and `max_turn` 0.3, `drag_step` 0.12: 12/16;
 a 7-keyframe expert with a lifted path for the placements and one re-placement: 9/16. Also measured
