@@ -955,16 +955,6 @@ def _other_variation_done(env, state, other):
   return np.asarray(jax.vmap(task.success)(d, info))
 
 
-# Known, not fixed (2026-12-16, CPU, seed 1, one episode per variation): in meat_off_grill's
-# other-instruction episodes a fingertip sinks 11.9 mm into the chicken (the tolerance is 10 mm).
-# Found 2026-12-18 (10.7 mm then): in that episode (the chicken's), the grasp welded the capsule
-# 5.5 mm off the fingers' centre line and level with the TCP instead of 4 mm above it (fingers at
-# 15.6 / 6.5 mm instead of the usual ~19 / 19), so both fingers squeeze a welded chicken: 10.2 and
-# 8.2 mm deep. MJX's contacts (mjx.forward on the recorded qpos) agree with C MuJoCo's: the
-# contacts are found, not missed. The same seed's steak episode and seed 0's two are within 1.2 mm.
-KNOWN_PENETRATION = {"meat_off_grill": "a fingertip sinks into the chicken beyond PENETRATION_TOL"}
-
-
 def test_expert_succeeds(runner):
   env = runner.env
   state, trace, success = runner(EXPERT, seed=0)
@@ -992,17 +982,9 @@ def test_expert_for_another_instruction_fails(runner):
   checked = other < variation if env.name in NESTED_COUNTS else np.ones(other.shape, bool)
   assert checked.any()
   assert not success[checked].any(), f"{env.name}: the other instruction's expert succeeded: {success}"
-  known_penetration = None     # the goal checks below still run; the xfail comes after them
-  try:
-    check_plausible(env, trace, state)
-  except AssertionError as e:
-    if env.name not in KNOWN_PENETRATION or "overlap" not in str(e):
-      raise
-    known_penetration = f"{KNOWN_PENETRATION[env.name]}: {e}"
+  check_plausible(env, trace, state)
   done = _other_variation_done(env, state, other)[checked]
   assert done.mean() >= 0.95, f"{env.name}: the other variation's goal was reached in {done.mean():.0%}"
-  if known_penetration:
-    pytest.xfail(known_penetration)
 
 
 def _noop(runner, num_steps, seed=2):

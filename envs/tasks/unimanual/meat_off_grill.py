@@ -6,6 +6,11 @@ lifted), and an open hood at the back. On the grate lie two pieces of meat, both
 `object`s: `chicken` (a capsule, a drumstick) and `steak` (a flat box), long axes front-back, in two
 slots left and right whose assignment is random per episode, each jittered in position and yaw.
 
+The grate is 0.34 m wide: an open finger reaches 56 mm (40 mm opening + 16 mm finger) out of the meat's
+centre, a meat lies up to 85 mm out of the grate's centre, and the rim's inner face is 158 mm out. With a
+0.30 m grate (until 2026-12-21) an outer finger could come down on the rim: the hand stopped 4 mm high,
+the closing fingers shoved the chicken against the rim and sank 10 mm into it.
+
 Placement: the grill's centre jitters in x, y (`centre_x`, `centre_y`, layout frame) and its yaw by
 +- `yaw_jitter` around facing the acting arm.
 
@@ -37,7 +42,7 @@ T = scene_lib.TABLE_HEIGHT
 MEATS = ("chicken", "steak")
 
 # Grill geometry (grill frame: origin on the table under the grate's centre, x across, -y to the arm).
-_GRILL_HALF = (0.15, 0.11)
+_GRILL_HALF = (0.17, 0.11)   # wide enough that an open finger never lands on the rim (below)
 _GRATE = 0.08            # grate height above the table
 _RIM = 0.025             # rim height above the grate
 _WALL = 0.006            # rim half thickness
