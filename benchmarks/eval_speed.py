@@ -80,7 +80,8 @@ def main(argv=None) -> dict:
                                       args.compile_workers)
     rows = []
     for task, (run, compile_s) in compiled.items():
-        jax.block_until_ready(run(seeds))  # untimed first call
+        # Untimed first call; the batch runs the whole budget unless every episode succeeds.
+        keyframes = int(jax.block_until_ready(run(seeds))["keyframes"])
         best = float("inf")
         for _ in range(args.repeats):
             start = time.perf_counter()
@@ -89,7 +90,7 @@ def main(argv=None) -> dict:
         batches = math.ceil(args.episodes / args.batch)
         rows.append({"task": task, "compile_s": compile_s, "batch_s": best,
                      "episodes_per_min": 60 * args.batch / best,
-                     "keyframes_per_s": args.batch * args.max_steps / best,
+                     "keyframes": keyframes, "keyframes_per_s": args.batch * keyframes / best,
                      "protocol_s": batches * best})
         print(f"{task}: compile {compile_s:.1f} s, {best:.2f} s per batch of {args.batch}", flush=True)
     total = sum(r["protocol_s"] for r in rows)

@@ -1,4 +1,4 @@
-"""Batched, jitted keyframe rollouts of a policy in an env (one `lax.scan` over keyframes).
+"""Batched, jitted keyframe rollouts of a policy in an env (one loop over keyframes).
 
 A policy here is `policy(env, state, rng) -> action [2, 9]` for one env; `rollout` vmaps it. The
 scripted expert, a no-op (hold still) and a random-keyframe policy are provided; the evaluation of
@@ -59,7 +59,8 @@ def switch_policy(policies: tuple[Policy, ...]) -> Policy:
 def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Array,
             num_steps: int | None = None, record_obs: bool = False,
             policy_index: jax.Array | None = None):
-  """Runs B episodes in parallel, stopping each at success (later actions are ignored).
+  """Runs B episodes in parallel, stopping each at success (later actions are ignored), and the whole
+  batch once all have succeeded (without `record_obs`).
 
   Args:
     env: the environment.
@@ -73,7 +74,8 @@ def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Ar
     policy_index: int [B], stored in `state.info["policy"]` for `switch_policy` (default zeros).
 
   Returns:
-    dict with success [B] bool, steps [B] (keyframes until success or the budget), and, with
+    dict with success [B] bool, steps [B] (keyframes until success or the budget), keyframes (how
+    many keyframes the batch ran: the budget, or fewer once all succeeded), and, with
     record_obs, obs (each [T+1, B, ...]: the observation before each keyframe and the final one) and
     actions [T, B, 2, 9].
   """
@@ -96,9 +98,23 @@ def rollout(env: env_lib.Env, policy: Policy, rng: jax.Array, variations: jax.Ar
     out = (state.obs, action) if record_obs else None
     return new, out
 
-  state, trace = jax.lax.scan(one_step, state, jnp.arange(num_steps))
+  if record_obs:
+    state, trace = jax.lax.scan(one_step, state, jnp.arange(num_steps))
+    keyframes = jnp.int32(num_steps)
+  else:
+    # Nothing to record: stop once every episode has succeeded (a batch of expert episodes ends after
+    # the expert's keyframes, not the whole budget). The outcome is the scan's, keyframe for keyframe.
+    def unfinished(carry):
+      k, state = carry
+      return (k < num_steps) & ~jnp.all(state.metrics["success"])
+
+    def next_keyframe(carry):
+      k, state = carry
+      return k + 1, one_step(state, k)[0]
+
+    keyframes, state = jax.lax.while_loop(unfinished, next_keyframe, (jnp.zeros((), jnp.int32), state))
   success = state.metrics["success"]
-  result = {"success": success, "steps": state.info["step"]}
+  result = {"success": success, "steps": state.info["step"], "keyframes": keyframes}
   if record_obs:
     obs, actions = trace
     result["obs"] = jax.tree.map(lambda seq, last: jnp.concatenate([seq, last[None]]), obs, state.obs)
