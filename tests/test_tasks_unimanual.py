@@ -595,19 +595,26 @@ def test_meat_success_needs_the_named_meat_on_the_table_released(envs_by_task):
     assert not _success(env, d, v), "the other meat off the grill, the named one still on it"
 
 
-def test_turn_tap_success_needs_the_named_tap_turned(envs_by_task):
+def test_turn_tap_success_needs_the_named_tap_turned_and_held(envs_by_task):
   env = envs_by_task["turn_tap"]
   adr = [env.task.bound.joint_qpos(f"tap_{t}_hinge") for t in ("left", "right")]
   threshold = env.task.config["turn_threshold"]
+  arm = robot.ARMS.index(env.task.frame.arm)
+
+  def holds(slot):   # `held` with the acting arm's gripper on graspable `slot` (the handles: 0, 1)
+    return tuple(slot if a == arm else -1 for a in range(2))
+
   for v in range(2):
     d = _initial(env, v)
-    assert not _success(env, d, v), "taps start closed"
+    assert not _success(env, d, v, holds(v)), "taps start closed"
     d.qpos[adr[1 - v]] = 1.6
-    assert not _success(env, d, v), "the other tap turned"
+    assert not _success(env, d, v, holds(1 - v)), "the other tap turned"
     d.qpos[adr[v]] = threshold - 0.1
-    assert not _success(env, d, v), "the named tap turned only part of the way"
+    assert not _success(env, d, v, holds(v)), "the named tap turned only part of the way"
     d.qpos[adr[v]] = threshold + 0.05
-    assert _success(env, d, v)
+    assert not _success(env, d, v), "turned far enough but not held (knocked round)"
+    assert not _success(env, d, v, holds(1 - v)), "turned far enough, the other tap held"
+    assert _success(env, d, v, holds(v))
 
 
 def test_push_buttons_success_needs_the_named_sequence_in_order(envs_by_task):

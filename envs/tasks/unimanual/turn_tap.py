@@ -14,7 +14,11 @@ Placement: the fixture's centre jitters in x, y (`centre_x`, `centre_y`, layout 
 Variations (2): 0 left tap, 1 right tap.
 
 Success: the named handle has turned by at least `turn_threshold` rad in its opening direction (its
-hinge angle; the other tap is not checked, and turning it does not help).
+hinge angle; the other tap is not checked, and turning it does not help) and a gripper holds it. The
+hold is ours, not RLBench's (its condition is the joint angle alone): our arms are stiff position servos
+without torque limits, and random keyframes that swing an arm through a handle knock it round, past the
+threshold in 23% of episodes on the angle alone (32 seeds per tap, 2026-12-21); a stiffer hinge does
+not stop that (frictionloss 3 / 6 / 10 N m: 6% / 3% / 3%, 64 episodes each).
 
 Expert (4 keyframes, from the handle's current angle):
   0. above the bar's centre, gripper open, top-down, TCP x along the bar (fingers across it), wrist yaw
@@ -130,7 +134,8 @@ class TurnTap(base.Task):
     return data.qpos[self._hinge_adr]
 
   def success(self, data, info):
-    return self.angles(data)[info["variation"]] >= self.config["turn_threshold"]
+    v = info["variation"]
+    return (self.angles(data)[v] >= self.config["turn_threshold"]) & jnp.any(info["held"] == v)
 
   # ---------------------------------------------------------------------------------------------
   def expert_action(self, data, info, k):
