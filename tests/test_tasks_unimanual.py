@@ -235,6 +235,12 @@ def _success(env, d, variation, held=(-1, -1), task_state=None):
   return bool(jax.jit(env.task.success)(mjx.put_data(m, d), info))
 
 
+def _holding(env, slot):
+  """`held` (per arm) with the acting arm's gripper on graspable `slot`, the other arm empty."""
+  arm = robot.ARMS.index(env.task.frame.arm)
+  return tuple(slot if a == arm else -1 for a in range(2))
+
+
 def _set_free(env, d, body, pos, quat=(1.0, 0.0, 0.0, 0.0)):
   adr = env.task.bound.free_qpos(body)
   d.qpos[adr:adr + 7] = np.concatenate([pos, quat])
@@ -245,22 +251,24 @@ def _yaw_quat(yaw):
   return [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
 
 
-def test_open_drawer_success_needs_the_named_drawer_out(envs_by_task):
+def test_open_drawer_success_needs_the_named_drawer_out_and_held(envs_by_task):
   env = envs_by_task["open_drawer"]
   adr = [env.task.bound.joint_qpos(f"drawer_{n}_slide") for n in ("top", "middle", "bottom")]
   threshold = env.task.config["open_threshold"]
   for v in range(3):
     d = _initial(env, v)
-    assert not _success(env, d, v), "all drawers closed"
+    assert not _success(env, d, v, _holding(env, v)), "all drawers closed"
     for other in range(3):
       d.qpos[adr] = 0.0
       d.qpos[adr[other]] = 0.18
-      assert _success(env, d, v) == (other == v), f"variation {v}, drawer {other} open"
+      assert _success(env, d, v, _holding(env, other)) == (other == v), f"variation {v}, drawer {other} open"
     d.qpos[adr] = 0.18
     d.qpos[adr[v]] = threshold - 0.02
-    assert not _success(env, d, v), "the named drawer only ajar, all others open"
+    assert not _success(env, d, v, _holding(env, v)), "the named drawer only ajar, all others open"
     d.qpos[adr[v]] = threshold + 0.005
-    assert _success(env, d, v)
+    assert not _success(env, d, v), "out far enough but not held (knocked out)"
+    assert not _success(env, d, v, _holding(env, (v + 1) % 3)), "out far enough, another handle held"
+    assert _success(env, d, v, _holding(env, v))
 
 
 def test_slide_block_success_needs_the_block_on_the_named_target(envs_by_task):
@@ -599,11 +607,7 @@ def test_turn_tap_success_needs_the_named_tap_turned_and_held(envs_by_task):
   env = envs_by_task["turn_tap"]
   adr = [env.task.bound.joint_qpos(f"tap_{t}_hinge") for t in ("left", "right")]
   threshold = env.task.config["turn_threshold"]
-  arm = robot.ARMS.index(env.task.frame.arm)
-
-  def holds(slot):   # `held` with the acting arm's gripper on graspable `slot` (the handles: 0, 1)
-    return tuple(slot if a == arm else -1 for a in range(2))
-
+  holds = functools.partial(_holding, env)
   for v in range(2):
     d = _initial(env, v)
     assert not _success(env, d, v, holds(v)), "taps start closed"

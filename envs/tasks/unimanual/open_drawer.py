@@ -14,7 +14,11 @@ Placement: the chest's front centre jitters in x, y (`front_x`, `front_y`) and i
 Variations (3): which drawer to open: 0 top, 1 middle, 2 bottom.
 
 Success: the named drawer is out by at least `open_threshold` (its slide joint; the other drawers are
-not checked, like RLBench; opening a wrong drawer leaves the named one closed and fails).
+not checked, like RLBench; opening a wrong drawer leaves the named one closed and fails) and a gripper
+holds its handle. The hold is ours, not RLBench's (its condition is the joint alone): random keyframes
+of our stiff, torque-unlimited arms knock a lightly damped drawer out to its stop, 25% of episodes on
+the joint alone (32 seeds per drawer, 2026-12-21), none of them holding a handle (48 episodes
+inspected). turn_tap has the same rule for the same reason.
 
 Expert (3 keyframes, like RLBench's waypoints, from the handle's current pose):
   0. pre-grasp `approach` m in front of the handle, gripper open, horizontal approach along the drawer's
@@ -111,7 +115,8 @@ class OpenDrawer(base.Task):
     return data.qpos[self._slide_adr]
 
   def success(self, data, info):
-    return self.opening(data)[info["variation"]] >= self.config["open_threshold"]
+    v = info["variation"]
+    return (self.opening(data)[v] >= self.config["open_threshold"]) & jnp.any(info["held"] == v)
 
   # ---------------------------------------------------------------------------------------------
   def expert_action(self, data, info, k):
