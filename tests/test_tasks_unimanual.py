@@ -579,28 +579,45 @@ def test_sweep_success_needs_all_dirt_in_the_named_pan(envs_by_task):
     assert not _success(env, d, v), "dirt above the pan, not in it"
 
 
-def test_meat_success_needs_the_named_meat_on_the_table_released(envs_by_task):
+def test_meat_success_needs_the_named_meat_taken_off_onto_the_table_and_released(envs_by_task):
   env = envs_by_task["meat_off_grill"]
   task = env.task
   heights = {"chicken": 0.02, "steak": 0.012}
+  both_lifted = {"lifted": jnp.ones(2, bool)}
   for v, meat in enumerate(("chicken", "steak")):
+    lifted = {"lifted": jnp.arange(2) == v}
     d = _initial(env, v, seed=v)
-    assert not _success(env, d, v), "both meats start on the grill"
+    assert not _success(env, d, v, task_state=lifted), "both meats start on the grill"
     grill = d.xpos[task.bound.body("grill")]
     off = np.array([grill[0], grill[1] - 0.25, T + heights[meat]])
     _set_free(env, d, meat, off)
-    assert _success(env, d, v), "on the table in front of the grill"
-    assert not _success(env, d, v, held=(v, -1)), "still held by the (right) gripper"
-    assert not _success(env, d, v, held=(-1, v)), "still held by the other gripper"
-    assert _success(env, d, v, held=(1 - v, -1)), "holding the other meat does not matter"
+    assert _success(env, d, v, task_state=lifted), "on the table in front of the grill"
+    assert not _success(env, d, v, task_state={"lifted": jnp.arange(2) != v}), (
+        "on the table, but never held: knocked off")
+    assert not _success(env, d, v, held=(v, -1), task_state=lifted), "still held by the (right) gripper"
+    assert not _success(env, d, v, held=(-1, v), task_state=lifted), "still held by the other gripper"
+    assert _success(env, d, v, held=(1 - v, -1), task_state=both_lifted), (
+        "holding the other meat does not matter")
     _set_free(env, d, meat, off + [0, 0, 0.1])
-    assert not _success(env, d, v), "lifted off the grill but in the air"
+    assert not _success(env, d, v, task_state=lifted), "lifted off the grill but in the air"
     _set_free(env, d, meat, [off[0], off[1], 0.02])
-    assert not _success(env, d, v), "fallen to the floor"
+    assert not _success(env, d, v, task_state=lifted), "fallen to the floor"
     d = _initial(env, v, seed=v)
     other = ("chicken", "steak")[1 - v]
     _set_free(env, d, other, [grill[0], grill[1] - 0.25, T + heights[other]])
-    assert not _success(env, d, v), "the other meat off the grill, the named one still on it"
+    assert not _success(env, d, v, task_state=both_lifted), (
+        "the other meat off the grill, the named one still on it")
+
+
+def test_meat_lifted_latches_once_a_gripper_holds_it(envs_by_task):
+  env = envs_by_task["meat_off_grill"]
+  d = mjx.put_data(env.mj_model, _initial(env, 0))
+  state = {"lifted": jnp.zeros(2, bool)}
+  for held, lifted in (((-1, -1), [False, False]), ((-1, 1), [False, True]), ((-1, -1), [False, True]),
+                       ((0, -1), [True, True])):
+    state = env.task.update(d, {"task": state, "held": jnp.asarray(held, jnp.int32),
+                                "variation": jnp.int32(0), "step": jnp.int32(1)})
+    np.testing.assert_array_equal(state["lifted"], lifted, err_msg=f"held {held}")
 
 
 def test_turn_tap_success_needs_the_named_tap_turned_and_held(envs_by_task):

@@ -17,7 +17,10 @@ Placement: the grill's centre jitters in x, y (`centre_x`, `centre_y`, layout fr
 Variations (2): 0 chicken, 1 steak.
 
 Success: the named meat is off the grill: lying on the table top (its centre below table +
-`max_height` and above the table top), held by no gripper. Taking the other piece off does not count.
+`max_height` and above the table top), held by no gripper now, and taken off by one (a gripper has held
+it during the episode: task state `lifted`, per meat). Taking the other piece off does not count. The
+"taken by a gripper" part is ours: without it random keyframes knock a meat off the grate onto the
+table in 11% of episodes (32 seeds per meat, 2026-12-21).
 
 Expert (4 keyframes, from the meat's current pose):
   0. above the meat, gripper open, top-down, TCP x along the meat (fingers across it), lifted path;
@@ -141,13 +144,17 @@ class MeatOffGrill(base.Task):
       xy = centre_w + rot @ local
       pose = jnp.concatenate([xy, jnp.array([T + _GRATE + _HALF_HEIGHT[m]]), base.yaw_quat(meat_yaw[i])])
       qpos = qpos.at[self._meat_qpos[i]:self._meat_qpos[i] + 7].set(pose)
-    return qpos, {}
+    return qpos, {"lifted": jnp.zeros(len(MEATS), bool)}
+
+  def update(self, data, info):
+    held_now = jnp.any(info["held"][:, None] == jnp.arange(len(MEATS))[None, :], axis=0)
+    return {**info["task"], "lifted": info["task"]["lifted"] | held_now}
 
   def success(self, data, info):
     v = info["variation"]
     z = data.xpos[self._meat[v], 2]
     on_table = (z > T) & (z < T + self.config["max_height"])
-    return on_table & jnp.all(info["held"] != v)
+    return on_table & jnp.all(info["held"] != v) & info["task"]["lifted"][v]
 
   # ---------------------------------------------------------------------------------------------
   def expert_action(self, data, info, k):
