@@ -2,6 +2,7 @@
 
     python -m benchmarks.task_success [--tasks bimanual|unimanual|all|name,name] [--seeds 32]
                                       [--batch-size 64] [--compile-workers 1] [--json out.json]
+                                      [--progress-dir DIR]
 
 For every task, one compiled rollout (render off, the task's own scene defaults) runs, for each
 variation, `--seeds` episodes of the expert, of the expert's keyframes through the policy's action
@@ -11,6 +12,12 @@ so a task compiles once. Seeds are 0..seeds-1 per variation (episode keys from `
 the same as demo generation). Prints a Markdown table and whether each task meets the bars of the
 task issues (expert and discretised expert >= 95% on every variation, no-op 0%, random < 5%); `--json` also writes the numbers.
 
+With `--progress-dir`, every finished batch is saved there (one JSON file per task, written
+atomically) with a fingerprint of the simulation code (every file of the `envs` and `anybimanual_jax`
+packages); a rerun with the same arguments skips the batches already saved, so a long task can be
+measured over several sittings. A file whose fingerprint, seeds, batch size or variations differ is
+an error, never silently mixed in.
+
 The unit tests run the same policies on a few seeds; this is where the full 32 seeds per variation are
 reported (benchmarks/RESULTS.md).
 """
@@ -18,7 +25,10 @@ from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import json
+import pathlib
+import sys
 import time
 
 import jax
@@ -52,14 +62,62 @@ def compile_task(task: str, batch_size: int, seeds: int):
   return env, run.lower(demos.episode_keys(list(range(batch_size))), index, index).compile(), batch_size
 
 
-def measure_task(task: str, env, run, seeds: int, batch_size: int) -> dict:
+def code_fingerprint() -> str:
+  """sha256 over the relative paths and contents of every file in the `envs` and `anybimanual_jax`
+  packages (caches excluded) and of this file: what a saved batch's success depends on."""
+  this = pathlib.Path(__file__)
+  files = [(this, this.parent.parent)]
+  for package in (envs, evaluation):
+    root = pathlib.Path(package.__file__).parent
+    files += [(f, root.parent) for f in root.rglob("*")]
+  digest = hashlib.sha256()
+  for path, anchor in sorted(files):
+    if path.is_file() and "__pycache__" not in path.parts:
+      digest.update(str(path.relative_to(anchor)).encode() + b"\0" + path.read_bytes() + b"\0")
+  return digest.hexdigest()
+
+
+def _load_progress(path: pathlib.Path, header: dict) -> list[bool]:
+  """The saved successes of the finished batches in `path` ([] when there is none); an error when the
+  file was written for other arguments or other code."""
+  if not path.exists():
+    return []
+  try:
+    saved = json.loads(path.read_text())
+    done = saved["success"]
+  except (ValueError, KeyError, TypeError) as e:
+    raise ValueError(f"{path}: not a task_success progress file ({e}); delete it to start over") from e
+  for key, value in header.items():
+    if saved.get(key) != value:
+      raise ValueError(f"{path}: saved with {key}={saved.get(key)!r}, this run has {value!r}; "
+                       "delete the file to start over, or rerun with the arguments and code it was saved with")
+  if not isinstance(done, list) or len(done) > header["episodes"]:
+    raise ValueError(f"{path}: field 'success' must be a list of at most {header['episodes']} booleans")
+  return [bool(x) for x in done]
+
+
+def measure_task(task: str, env, run, seeds: int, batch_size: int,
+                 progress_path: str | pathlib.Path | None = None) -> dict:
   """{policy: success rate per variation [V]} plus timings, over `seeds` seeds per variation, with
-  `run` and `batch_size` from `compile_task`."""
+  `run` and `batch_size` from `compile_task`. With `progress_path`, the successes so far are saved
+  there after every batch, and batches already saved there are not run again."""
   # Every (policy, variation, seed) episode, in fixed-size batches (the last one padded).
   jobs = [(p, v, s) for p in range(len(POLICIES)) for v in range(env.num_variations) for s in range(seeds)]
   success = np.zeros(len(jobs), bool)
+  first = 0
+  if progress_path is not None:
+    progress_path = pathlib.Path(progress_path)
+    header = {"task": task, "seeds_per_variation": seeds, "variations": env.num_variations,
+              "batch_size": batch_size, "episodes": len(jobs), "policies": list(POLICIES),
+              "code": code_fingerprint()}
+    done = _load_progress(progress_path, header)
+    first = len(done)
+    success[:first] = done
+    if first:
+      print(f"{task}: resuming from {progress_path}: {first} of {len(jobs)} episodes saved",
+            file=sys.stderr, flush=True)
   t0 = time.perf_counter()
-  for start in range(0, len(jobs), batch_size):
+  for start in range(first, len(jobs), batch_size):
     chunk = jobs[start:start + batch_size]
     padded = chunk + [chunk[-1]] * (batch_size - len(chunk))
     p, v, s = (np.asarray(x, np.int32) for x in zip(*padded))
@@ -67,10 +125,16 @@ def measure_task(task: str, env, run, seeds: int, batch_size: int) -> dict:
     keys = demos.episode_keys((v * 100_000 + s).tolist())
     out = np.asarray(run(keys, jnp.asarray(v), jnp.asarray(p)))
     success[start:start + len(chunk)] = out[:len(chunk)]
+    end = start + len(chunk)
+    if progress_path is not None:
+      fileio.atomic_write_text(progress_path, json.dumps(
+          {**header, "success": success[:end].astype(int).tolist()}))
+    print(f"{task}: {end}/{len(jobs)} episodes ({POLICIES[chunk[0][0]]}...{POLICIES[chunk[-1][0]]}), "
+          f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
   seconds = time.perf_counter() - t0
   rates = success.reshape(len(POLICIES), env.num_variations, seeds).mean(axis=-1)
   result = {"task": task, "seeds_per_variation": seeds, "variations": env.num_variations,
-            "episodes": len(jobs), "seconds": seconds}
+            "episodes": len(jobs), "seconds": seconds, "episodes_resumed": first}
   for i, name in enumerate(POLICIES):
     result[name] = rates[i].tolist()
   result["meets_bars"] = bool((rates[EXPERT] >= EXPERT_BAR).all()
@@ -92,6 +156,8 @@ def main(argv=None) -> None:
   parser.add_argument("--batch-size", type=int, default=64)
   parser.add_argument("--compile-workers", type=int, default=1, help="tasks compiled at once (threads)")
   parser.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+  parser.add_argument("--progress-dir", default=None,
+                      help="save every finished batch here (TASK.json) and resume from what is saved")
   args = parser.parse_args(argv)
   if args.seeds < 1 or args.batch_size < 1:
     parser.error("--seeds and --batch-size must be >= 1")
@@ -106,10 +172,12 @@ def main(argv=None) -> None:
       args.compile_workers)
   results = []
   for task, ((env, run, batch_size), compile_s) in compiled.items():
-    r = {**measure_task(task, env, run, args.seeds, batch_size), "compile_s": compile_s}
+    progress = None if args.progress_dir is None else pathlib.Path(args.progress_dir) / f"{task}.json"
+    r = {**measure_task(task, env, run, args.seeds, batch_size, progress), "compile_s": compile_s}
     results.append(r)
     print(f"| {task} | {r['variations']} | {_fmt(r['expert'])} | {_fmt(r['discretized'])} | {np.mean(r['noop']):.0%} | "
-          f"{np.mean(r['random']):.0%} | {'yes' if r['meets_bars'] else 'NO'} | {r['seconds']:.0f} |",
+          f"{np.mean(r['random']):.0%} | {'yes' if r['meets_bars'] else 'NO'} | {r['seconds']:.0f}"
+          f"{f' (this sitting; {resumed} episodes resumed)' if (resumed := r['episodes_resumed']) else ''} |",
           flush=True)
     if args.json:  # after every task: a run cut short keeps what it measured
       fileio.atomic_write_text(args.json, json.dumps(
