@@ -13,8 +13,8 @@ the same as demo generation). Prints a Markdown table and whether each task meet
 task issues (expert and discretised expert >= 95% on every variation, no-op 0%, random < 5%); `--json` also writes the numbers.
 
 With `--progress-dir`, every finished batch is saved there (one JSON file per task, written
-atomically) with a fingerprint of the simulation code (every file of the `envs` and `anybimanual_jax`
-packages); a rerun with the same arguments skips the batches already saved, so a long task can be
+atomically) with a fingerprint of the code it ran (`code_fingerprint`: the `envs` and `anybimanual_jax`
+packages and this file, less the other tasks' modules); a rerun with the same arguments skips the batches already saved, so a long task can be
 measured over several sittings. A file whose fingerprint, seeds, batch size or variations differ is
 an error, never silently mixed in.
 
@@ -24,8 +24,11 @@ reported (benchmarks/RESULTS.md).
 from __future__ import annotations
 
 import argparse
+import ast
 import functools
 import hashlib
+import inspect
+import os
 import json
 import pathlib
 import sys
@@ -62,17 +65,53 @@ def compile_task(task: str, batch_size: int, seeds: int):
   return env, run.lower(demos.episode_keys(list(range(batch_size))), index, index).compile(), batch_size
 
 
-def code_fingerprint() -> str:
-  """sha256 over the relative paths and contents of every file in the `envs` and `anybimanual_jax`
-  packages (caches excluded) and of this file: what a saved batch's success depends on."""
+def _task_module_files(root: pathlib.Path) -> set[pathlib.Path]:
+  """The task modules (one task each) under `root`/tasks/<suite>/: the files a task's fingerprint
+  leaves out unless they are its own or imported by it."""
+  return {f for f in root.glob("tasks/*/*.py") if not f.name.startswith("_")}
+
+
+def _imported_task_files(path: pathlib.Path, envs_root: pathlib.Path,
+                         task_files: set[pathlib.Path]) -> set[pathlib.Path]:
+  """`path` and, transitively, the task modules it imports (`from envs.tasks.S import name`,
+  `from envs.tasks.S.name import ...`, `import envs.tasks.S.name`)."""
+  seen, todo = set(), [path]
+  while todo:
+    f = todo.pop()
+    if f in seen:
+      continue
+    seen.add(f)
+    candidates = []
+    for node in ast.walk(ast.parse(f.read_text())):
+      if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("envs."):
+        candidates += [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+      elif isinstance(node, ast.Import):
+        candidates += [a.name for a in node.names if a.name.startswith("envs.")]
+    for name in candidates:
+      module_file = envs_root.joinpath(*name.split(".")[1:]).with_suffix(".py")
+      if module_file in task_files:
+        todo.append(module_file)
+  return seen
+
+
+def code_fingerprint(task_module_file: str | os.PathLike | None = None) -> str:
+  """sha256 over the relative paths and contents of the files a task's success depends on: this
+  file, every file of the `anybimanual_jax` and `envs` packages (caches excluded) except the other
+  tasks' modules; with `task_module_file` None, every task module too. A fix to one task therefore
+  leaves the saved batches of the others valid."""
   this = pathlib.Path(__file__)
   files = [(this, this.parent.parent)]
   for package in (envs, evaluation):
     root = pathlib.Path(package.__file__).parent
     files += [(f, root.parent) for f in root.rglob("*")]
+  envs_root = pathlib.Path(envs.__file__).parent
+  left_out = set()
+  if task_module_file is not None:
+    task_files = _task_module_files(envs_root)
+    left_out = task_files - _imported_task_files(pathlib.Path(task_module_file), envs_root, task_files)
   digest = hashlib.sha256()
   for path, anchor in sorted(files):
-    if path.is_file() and "__pycache__" not in path.parts:
+    if path.is_file() and "__pycache__" not in path.parts and path not in left_out:
       digest.update(str(path.relative_to(anchor)).encode() + b"\0" + path.read_bytes() + b"\0")
   return digest.hexdigest()
 
@@ -96,6 +135,12 @@ def _load_progress(path: pathlib.Path, header: dict) -> list[bool]:
   return [bool(x) for x in done]
 
 
+def _task_file(env) -> str | None:
+  """The source file of `env`'s task class (None for an env without one, as in the unit tests)."""
+  task = getattr(env, "task", None)
+  return None if task is None else inspect.getsourcefile(type(task))
+
+
 def measure_task(task: str, env, run, seeds: int, batch_size: int,
                  progress_path: str | pathlib.Path | None = None) -> dict:
   """{policy: success rate per variation [V]} plus timings, over `seeds` seeds per variation, with
@@ -109,7 +154,7 @@ def measure_task(task: str, env, run, seeds: int, batch_size: int,
     progress_path = pathlib.Path(progress_path)
     header = {"task": task, "seeds_per_variation": seeds, "variations": env.num_variations,
               "batch_size": batch_size, "episodes": len(jobs), "policies": list(POLICIES),
-              "code": code_fingerprint()}
+              "code": code_fingerprint(_task_file(env))}
     done = _load_progress(progress_path, header)
     first = len(done)
     success[:first] = done

@@ -87,14 +87,29 @@ def test_unreadable_progress_file_is_refused(tmp_path):
     _measure(FakeRun(), progress)
 
 
-def test_fingerprint_changes_with_the_simulation_code(monkeypatch, tmp_path):
+def test_fingerprint_follows_the_task_and_the_task_modules_it_imports(monkeypatch, tmp_path):
   before = task_success.code_fingerprint()
   assert before == task_success.code_fingerprint() and len(before) == 64
-  # A package whose files differ gives another fingerprint.
-  (tmp_path / "envs").mkdir()
-  (tmp_path / "envs" / "__init__.py").write_text("x = 1\n")
+  # A stand-in envs package: task b imports task a; task c is unrelated; base is shared code.
+  tasks = tmp_path / "envs" / "tasks" / "suite"
+  tasks.mkdir(parents=True)
+  (tmp_path / "envs" / "__init__.py").write_text("")
+  (tmp_path / "envs" / "tasks" / "base.py").write_text("shared = 1\n")
+  (tasks / "a.py").write_text("x = 1\n")
+  (tasks / "b.py").write_text("from envs.tasks.suite import a\n")
+  (tasks / "c.py").write_text("y = 1\n")
   monkeypatch.setattr(task_success, "envs", types.SimpleNamespace(__file__=str(tmp_path / "envs" / "__init__.py")))
-  first = task_success.code_fingerprint()
-  assert first != before
-  (tmp_path / "envs" / "__init__.py").write_text("x = 2\n")
-  assert task_success.code_fingerprint() != first
+  whole, of_b = task_success.code_fingerprint(), task_success.code_fingerprint(tasks / "b.py")
+  assert whole != before and of_b != whole
+
+  def changed(path, text):
+    path.write_text(text)
+    return task_success.code_fingerprint(tasks / "b.py") != of_b
+
+  assert not changed(tasks / "c.py", "y = 2\n")              # another task's module: left out
+  assert task_success.code_fingerprint() != whole             # ... but not from the whole-package one
+  assert changed(tasks / "a.py", "x = 2\n")                  # a task module b imports
+  (tasks / "a.py").write_text("x = 1\n")
+  assert changed(tasks / "b.py", "from envs.tasks.suite import a  # edited\n")   # its own module
+  (tasks / "b.py").write_text("from envs.tasks.suite import a\n")
+  assert changed(tmp_path / "envs" / "tasks" / "base.py", "shared = 2\n")     # shared code
