@@ -603,7 +603,8 @@ def test_expert(runner):
   if env.name == "bimanual_sweep_to_dustpan":         # the pan stands where the left arm set it down
     pan = np.asarray(state.data.xpos[:, bound.body("dustpan")])
     np.testing.assert_allclose(pan[:, :2], np.asarray(state.info["task"]["pan_xy"]), atol=0.01)
-    assert (np.abs(pan[:, 2] - TABLE) < 0.005).all(), pan[:, 2]
+    hover = env.task.config["pan_hover"]
+    assert (np.abs(pan[:, 2] - (TABLE + hover)) < 0.005).all(), pan[:, 2]
   if env.name == "put_in_fridge":                     # the right arm opened the door wide
     hinge = np.asarray(state.data.qpos[:, bound.joint_qpos("fridge_hinge")])
     assert (hinge > FRIDGE_OPEN_ANGLE).all(), f"door angles at the end: {hinge}"

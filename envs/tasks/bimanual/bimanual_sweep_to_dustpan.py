@@ -77,7 +77,10 @@ class BimanualSweepToDustpan(base.Task):
         "pan_distance": (0.17, 0.20),  # target: pan centre beyond the cluster centre along +y
         "pan_offset_x": (-0.02, 0.02),
         "pan_yaw_jitter": 0.15,
-        "pan_hover": 0.002,            # the held pan's walls this far above the table
+        # The held pan's walls this far above the table. At 0.002 the left hand's hold sat on a voxel
+        # boundary (z = 0.770 m) and the discretised hold pressed the pan into the table or lifted it
+        # 5 mm; at 0.007 the hold is within 2 mm of a voxel centre (0.785 m).
+        "pan_hover": 0.007,
         "max_height": _BACK_HEIGHT,    # success: dirt centres below the top of the pan's back wall
         "max_pan_height": 0.02,        # success: the pan's origin below table + this
         # expert (the sweeping arm's keys as the unimanual task's)

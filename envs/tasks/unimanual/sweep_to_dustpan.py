@@ -81,7 +81,12 @@ class SweepToDustpan(base.Task):
         # expert
         "approach": 0.08,
         "grasp_below_top": 0.025,
-        "sweep_clearance": 0.005,      # head bottom above the table while sweeping
+        # Head bottom above the table while sweeping. The hand's target is then within 2 mm of a
+        # voxel centre (z = 0.965 m; V = 100 over the scene bounds), so the policy's discretised
+        # keyframe keeps the head ~9 mm up. At 0.005 the target sat 0.3 mm below a voxel boundary,
+        # the discretised hand went 5 mm lower and the head dragged on the table (0.1 mm up): 30/32
+        # on variation 0 (2026-12-21, see benchmarks/RESULTS.md).
+        "sweep_clearance": 0.0095,
         "start_gap": 0.025,            # head face behind the rearmost dirt at the start
         "sweep_stop": 0.03,            # the head's centre stops this far before the pan's centre
     }
