@@ -7,6 +7,14 @@ import os
 
 # Keep JAX on the CPU in tests and make XLA use the few cores it has without oversubscription.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The tests compile many large programs (an MJX step per task, tiny models' train steps) and run each
+# on tiny batches for a few steps, so XLA's compile time dominates the suite on CPU. LLVM's -O0 without
+# its expensive passes compiles them faster (this 2-core CPU, 2026-12-21: an MJX task runner's test
+# 119 -> 79 s, a model train step's pair of tests 258 -> 168 s) for slower kernels. Floating point
+# semantics are unchanged (no fast math). Must be set before JAX starts its CPU backend; subprocesses
+# of the tests inherit it.
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAGS}".strip()
 
 import jax
 import pytest

@@ -262,7 +262,8 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent("""
 def test_two_devices_match_one(tiny_demo_root, tmp_path):
     script = _TWO_DEVICE_SCRIPT.format(tests=os.path.dirname(os.path.abspath(__file__)), root=tiny_demo_root,
                                        config=P2_CONFIG, tmp=str(tmp_path))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip())
     proc = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True,
                           text=True, timeout=1500)
     assert proc.returncode == 0, proc.stderr[-4000:]
