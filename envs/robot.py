@@ -209,17 +209,24 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
 
 
 def mat_to_quat(r: jax.Array) -> jax.Array:
-  """Rotation matrix -> unit quaternion wxyz with w >= 0 (branch-free, numerically safe)."""
-  m00, m11, m22 = r[0, 0], r[1, 1], r[2, 2]
-  qw = 0.5 * jnp.sqrt(jnp.maximum(1 + m00 + m11 + m22, 0.0))
-  qx = 0.5 * jnp.sqrt(jnp.maximum(1 + m00 - m11 - m22, 0.0))
-  qy = 0.5 * jnp.sqrt(jnp.maximum(1 - m00 + m11 - m22, 0.0))
-  qz = 0.5 * jnp.sqrt(jnp.maximum(1 - m00 - m11 + m22, 0.0))
-  qx = jnp.copysign(qx, r[2, 1] - r[1, 2])
-  qy = jnp.copysign(qy, r[0, 2] - r[2, 0])
-  qz = jnp.copysign(qz, r[1, 0] - r[0, 1])
-  q = jnp.array([qw, qx, qy, qz])
-  return q / jnp.linalg.norm(q)
+  """Rotation matrix [3, 3] -> unit quaternion wxyz with w >= 0, branch-free.
+
+  The largest of |w|, |x|, |y|, |z| is the pivot (Shepperd's method) and the other components come
+  from the matrix's off-diagonal sums and differences divided by it, so every rotation converts
+  accurately. (Taking each component's magnitude from the diagonal and its sign from an off-diagonal
+  difference is wrong near half turns, where those differences are rounding noise: the left arm's
+  home TCP is such a rotation, and the no-op's target flipped with the compiler's rounding.)
+  """
+  m00, m01, m02 = r[0, 0], r[0, 1], r[0, 2]
+  m10, m11, m12 = r[1, 0], r[1, 1], r[1, 2]
+  m20, m21, m22 = r[2, 0], r[2, 1], r[2, 2]
+  diag = jnp.array([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
+                    1 - m00 - m11 + m22])   # 4 (w^2, x^2, y^2, z^2)
+  candidates = jnp.array([[diag[0], m21 - m12, m02 - m20, m10 - m01],   # each 4 * pivot * q
+                          [m21 - m12, diag[1], m01 + m10, m02 + m20],
+                          [m02 - m20, m01 + m10, diag[2], m12 + m21],
+                          [m10 - m01, m02 + m20, m12 + m21, diag[3]]])
+  return normalize_quat(candidates[jnp.argmax(diag)])
 
 
 def quat_conj(q: jax.Array) -> jax.Array:

@@ -7,17 +7,25 @@ import os
 
 # Keep JAX on the CPU in tests and make XLA use the few cores it has without oversubscription.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# The tests compile many large programs (an MJX step per task, tiny models' train steps) and run each
-# on tiny batches for a few steps, so XLA's compile time dominates the suite on CPU. LLVM's -O0 without
-# its expensive passes compiles them faster (this 2-core CPU, 2026-12-21: an MJX task runner's test
-# 119 -> 79 s, a model train step's pair of tests 258 -> 168 s) for slower kernels. Floating point
-# semantics are unchanged (no fast math). Must be set before JAX starts its CPU backend; subprocesses
-# of the tests inherit it.
-FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAGS}".strip()
+# Most tests compile large programs (an MJX step per task, tiny models' train steps) and run them on
+# tiny batches for a few steps, so XLA's compile time dominates them on CPU: they compile with most of
+# XLA's optimisations off (`jax_disable_most_optimizations`: LLVM -O0 without its expensive passes;
+# floating point semantics unchanged). A test marked `xla_optimized` runs its programs for long
+# (hundreds of train steps) and compiles with the optimisations on. Measured on this 2-core CPU,
+# 2026-12-21 (whole suite, -n 2): optimisations off, an MJX task runner's backend compile ~35-50 s (vs
+# 110-210 s on), but test_overfit_two_tasks's 300 train steps took 1419 s (vs ~250 s on).
+# Subprocesses of the tests inherit the "off" default through the environment.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax
 import pytest
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+  """Picks XLA's optimisation level for the test before its fixtures are set up (they compile too)."""
+  optimized = item.get_closest_marker("xla_optimized") is not None
+  jax.config.update("jax_disable_most_optimizations", not optimized)
 
 
 def pytest_configure(config):
@@ -161,11 +169,27 @@ def xdist_group(module: str, runner_param=None) -> str:
   return module if runner_param is None else f"{module}--{runner_param}"
 
 
+# The modules that take longest (worker-seconds, 2026-12-21), started first so that the two workers
+# finish together; within a module, its `xla_optimized` (long-running) runners first.
+LONGEST_MODULES_FIRST = ("test_tasks_unimanual", "test_train", "test_tasks_part2", "test_train_anybimanual",
+                         "test_tasks_handover", "test_experiments_sweep", "test_tasks_sync")
+
+
+def _run_order(item):
+  name = item.module.__name__
+  rank = LONGEST_MODULES_FIRST.index(name) if name in LONGEST_MODULES_FIRST else len(LONGEST_MODULES_FIRST)
+  return rank, item.get_closest_marker("xla_optimized") is None
+
+
 def pytest_collection_modifyitems(items):
   for item in items:
     callspec = getattr(item, "callspec", None)
     param = callspec.params.get("runner") if callspec is not None else None
     item.add_marker(pytest.mark.xdist_group(xdist_group(item.module.__name__, param)))
+    # A module names the runners whose episodes run for long in XLA_OPTIMIZED_RUNNERS.
+    if param is not None and param in getattr(item.module, "XLA_OPTIMIZED_RUNNERS", ()):
+      item.add_marker(pytest.mark.xla_optimized)
+  items.sort(key=_run_order)   # stable: a module's tests stay together and in order
 
 
 if __name__ == "__main__":

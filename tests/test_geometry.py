@@ -265,3 +265,19 @@ def test_depth_to_points_by_hand():
   np.testing.assert_allclose(pts, [[[-1, 1, 0], [1, 1, 0]], [[-1, -1, 0], [1, -1, 0]]], atol=1e-6)
   k = geometry.camera_intrinsics(2, 2, 90.0)
   np.testing.assert_allclose(k, [[1, 0, 1], [0, 1, 1], [0, 0, 1]], atol=1e-12)
+
+
+def test_robot_mat_to_quat_round_trips_every_rotation_including_half_turns():
+  """envs.robot.mat_to_quat (the controller's and the experts' conversion) against quat_to_mat, on random
+  rotations and on exact half turns about random axes, whose off-diagonal differences are zero: a
+  conversion that takes the components' signs from those differences flips some of them."""
+  from envs import robot
+  rng = np.random.default_rng(0)
+  quats = rng.normal(size=(256, 4))
+  axes = rng.normal(size=(256, 3))
+  quats = np.concatenate([quats, np.concatenate([np.zeros((256, 1)), axes], 1)])
+  quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+  quats[quats[:, 0] < 0] *= -1
+  back = np.asarray(jax.vmap(lambda q: robot.mat_to_quat(robot.quat_to_mat(q)))(jnp.asarray(quats, jnp.float32)))
+  error = np.minimum(np.abs(back - quats).max(1), np.abs(back + quats).max(1))   # q and -q: one rotation
+  assert error.max() < 1e-5, (error.max(), quats[error.argmax()])

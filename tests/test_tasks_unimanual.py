@@ -48,6 +48,11 @@ COLOURED = (*SCREWING, "insert_peg", "stack_cups")   # objects in per-episode co
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
 MAX_VARIATIONS = 6             # at most this many variations in a batch (spread over all of them)
+# Runners whose expert episodes run for long: compiled with XLA's optimisations on (tests/conftest.py).
+# With them off (2026-12-21, this 2-core CPU, whole suite at -n 2) each of these tasks' tests took
+# 230-800 s in all (place_cups and sort_shape ~790 s), almost all of it running physics (their backend
+# compiles ~40 s).
+XLA_OPTIMIZED_RUNNERS = ("place_cups", "sort_shape", "stack_cups", "put_in_cupboard", "stack_blocks")
 PENETRATION_TOL = 0.01         # deepest allowed overlap of two geoms in a keyframe state (m)
 FIXTURE_TOL = 0.01             # how far a fixture (chest, tap, grill, target, dustpan) may be shoved (m)
 

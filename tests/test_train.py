@@ -25,6 +25,9 @@ from experiments import train as train_cli
 from experiments.configs import common
 from test_data import fake_cache
 
+# Hundreds of train steps of tiny models: run time, not compile time, dominates (tests/conftest.py).
+pytestmark = pytest.mark.xla_optimized
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 P2_CONFIG = os.path.join(REPO, "experiments", "configs", "peract2.py")
 P2_OVERRIDES = ["augment.enabled=false", "train.checkpoint_every=20",
