@@ -169,18 +169,6 @@ def xdist_group(module: str, runner_param=None) -> str:
   return module if runner_param is None else f"{module}--{runner_param}"
 
 
-# The modules that take longest (worker-seconds, 2026-12-21), started first so that the two workers
-# finish together; within a module, its `xla_optimized` (long-running) runners first.
-LONGEST_MODULES_FIRST = ("test_tasks_unimanual", "test_train", "test_tasks_part2", "test_train_anybimanual",
-                         "test_tasks_handover", "test_experiments_sweep", "test_tasks_sync")
-
-
-def _run_order(item):
-  name = item.module.__name__
-  rank = LONGEST_MODULES_FIRST.index(name) if name in LONGEST_MODULES_FIRST else len(LONGEST_MODULES_FIRST)
-  return rank, item.get_closest_marker("xla_optimized") is None
-
-
 def pytest_collection_modifyitems(items):
   for item in items:
     callspec = getattr(item, "callspec", None)
@@ -189,7 +177,6 @@ def pytest_collection_modifyitems(items):
     # A module names the runners whose episodes run for long in XLA_OPTIMIZED_RUNNERS.
     if param is not None and param in getattr(item.module, "XLA_OPTIMIZED_RUNNERS", ()):
       item.add_marker(pytest.mark.xla_optimized)
-  items.sort(key=_run_order)   # stable: a module's tests stay together and in order
 
 
 if __name__ == "__main__":
