@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmarks of benchmarks/RESULTS.md, in stages that each fit one 10-minute device call.
 #
-#   bash benchmarks/gpu_suite.sh OUT_DIR STAGE [SECONDS]
+#   bash benchmarks/gpu_suite.sh OUT_DIR STAGE [SECONDS] [TASKS]
 #
 # STAGE train:   train_speed at batch 4 in bf16, AnyBimanual-paper then its PerAct2-paper baseline
 #                (issue 6's overhead; AnyBimanual's paper compile alone takes > 3 minutes on an H100);
@@ -11,11 +11,13 @@
 #                100 episodes x 25 keyframes; the paper policy on one task), tasks compiled 12
 #                at a time.
 #       success: task_success, every task, 32 seeds per variation and policy.
+# TASKS (sim and success; default all) is a suite name or comma-separated task names: compiling all 30
+# tasks takes most of a call, so these stages are run a part at a time.
 # SECONDS bounds the whole stage (default 540): each benchmark gets what is left, and every benchmark
 # writes its JSON after each configuration or task, so a stage cut short keeps what it measured.
 # Logs and JSON files go to OUT_DIR.
 set -u
-out=${1:?OUT_DIR}; stage=${2:?STAGE}; budget=${3:-540}
+out=${1:?OUT_DIR}; stage=${2:?STAGE}; budget=${3:-540}; tasks=${4:-all}
 mkdir -p "$out"
 end=$((SECONDS + budget))
 left() { echo $((end - SECONDS > 1 ? end - SECONDS : 1)); }
@@ -41,16 +43,19 @@ case $stage in
     run train_peract2_b16 benchmarks.train_speed --kind peract2 --variant paper --batch 16 \
       --precision bfloat16,float32 --out "$out/train_peract2_b16.json" ;;
   sim)
-    run demo_speed benchmarks.demo_speed --tasks all --episodes 100 --batch-size 100 --image-size 128 \
+    run demo_speed benchmarks.demo_speed --tasks "$tasks" --episodes 100 --batch-size 100 --image-size 128 \
       --compile-workers 12 --json "$out/demo_speed.json"
-    run eval_speed benchmarks.eval_speed --config experiments/configs/peract2.py:small --tasks all \
+    run eval_speed benchmarks.eval_speed --config experiments/configs/peract2.py:small --tasks "$tasks" \
       --batch 50 --episodes 100 --image-size 128 --max-steps 25 --compile-workers 12 \
       --json "$out/eval_speed.json"
     run eval_speed_paper benchmarks.eval_speed --config experiments/configs/peract2.py:paper \
       --tasks lift_ball --batch 50 --episodes 100 --image-size 128 --max-steps 25 \
       --json "$out/eval_speed_paper.json" ;;
   success)
-    run task_success benchmarks.task_success --tasks all --seeds 32 --batch-size 256 \
-      --compile-workers 12 --json "$out/task_success.json" ;;
+    # Every finished batch is saved under progress/ (one file per task), packed into one archive at
+    # the end since a call returns at most 8 files.
+    run task_success benchmarks.task_success --tasks "$tasks" --seeds 32 --batch-size 512 \
+      --compile-workers 12 --json "$out/task_success.json" --progress-dir "$out/progress"
+    tar -czf "$out/progress.tgz" -C "$out" progress && rm -rf "$out/progress" ;;
   *) echo "unknown stage $stage (train, train_fp32, train_b16, sim, success)"; exit 2 ;;
 esac
