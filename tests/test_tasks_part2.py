@@ -51,8 +51,8 @@ KNOWN_FLING = "a random keyframe flings a body into the floor faster than a free
 # arm (right, left) holds at the end of the expert's episode (None: nothing); optional: `free_bodies`,
 # the free bodies that rest on the table at reset and must not drift in a no-op (default `bodies`);
 # `placed`, the bodies whose placement is random (default `bodies`); `still_joints`, fixture joints a
-# no-op leaves where they start; `random_known_overlap`, ((geom name parts, reason), ...) of the known
-# penetrations that random keyframes cause, turned into an xfail.
+# no-op leaves where they start; `random_known_failures`, ((message parts, reason), ...): check_states
+# failures under random keyframes that are known (an xfail when the message holds every part).
 _DIRT = tuple(f"dirt{i}" for i in range(5))
 TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate",
                         "expert_holds": (None, "plate")},
@@ -61,7 +61,7 @@ TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"
          # The dustpan's origin is on the table (its walls stand on it): checked separately.
          "bimanual_sweep_to_dustpan": {"bodies": ("broom", *_DIRT), "instruction": "sweep the dust to the pan",
                                        "expert_holds": ("broom", "dustpan"),
-                                       "random_known_overlap": ((("in the floor",), KNOWN_FLING),)},
+                                       "random_known_failures": ((("in the floor",), KNOWN_FLING),)},
          "put_in_fridge": {"bodies": ("bottle", "fridge_handle"), "free_bodies": ("bottle",),
                            "placed": ("bottle", "fridge"), "instruction": "put the bottle into the fridge",
                            "expert_holds": (None, None), "still_joints": ("fridge_hinge",)},
@@ -74,8 +74,8 @@ TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"
          "take_out_tray": {"bodies": ("tray",), "placed": ("tray", "oven"),
                            "instruction": "take tray out of oven", "expert_holds": (None, None),
                            "still_joints": ("oven_door_hinge",),
-                           "random_known_overlap": ((("oven_", "tray_"), KNOWN_SQUEEZE),
-                                                    (("finger", "oven_"), KNOWN_PRESS))},
+                           "random_known_failures": ((("overlap", "oven_", "tray_"), KNOWN_SQUEEZE),
+                                                     (("overlap", "finger", "oven_"), KNOWN_PRESS))},
          "straighten_rope": {"bodies": ("rope0", "rope5", "rope10"), "instruction": "straighten the rope",
                              "expert_holds": (None, None), "free_bodies": ("rope0",)}}
 TILT_TASKS = ("pick_plate", "pick_laptop")   # one arm tilts the slab for the other (PickPlate's expert)
@@ -83,9 +83,10 @@ LID_SHUT_TOL = 0.03        # pick_laptop: the lid's hinge angle (rad) in the exp
 FRIDGE_OPEN_ANGLE = 1.2    # put_in_fridge: the expert's door ends at least this open (rad)
 CONNECT_TOL = 0.005        # straighten_rope: a segment's start this close to the previous one's end
 # ... and under random keyframes, which yank the rope: the soft connects stretch for a keyframe or two
-# (2026-12-18, CPU, 36 keyframes: at most 24, 25 and 3 mm on seeds 21-23, under 1 mm in most
-# keyframes; the same seed gave under 5 mm on another machine's CPU), so a looser bound for any one
-# keyframe (under the 4 cm segment length: no connect comes apart) and CONNECT_TOL again at the end.
+# (2026-12-22, CPU, XLA's optimisations off, 36 keyframes: at most 5.4, 20.2 and 4.8 mm on seeds 21,
+# 22 and 26, under 1 mm in most keyframes; seed 27 is known to stretch for good, see the task's
+# docstring), so a looser bound for any one keyframe (under the 4 cm segment length: no connect comes
+# apart) and CONNECT_TOL again at the end.
 RANDOM_CONNECT_TOL = 0.035
 OVEN_DOOR_TOL = 0.02       # take_out_tray: the door's hinge (rad) is this close to shut (0) at reset, and
                            # to its open limit once the expert has opened it ...
@@ -442,14 +443,15 @@ def test_needs_the_tilt(runner):
   d.qpos[adr:adr + 7] = [0.23, 0.0, task.rest_height(), *_quat_z(0.0)]
   mujoco.mj_forward(m, d)
   pos, rot = task.grasp_pose(mjx.put_data(m, d))
-  q, pos_err, rot_err = robot.solve_ik(pos, robot.mat_to_quat(rot), jnp.asarray(robot.HOME_Q, jnp.float32),
-                                       jnp.asarray(env.index.base_pos[1], jnp.float32),
-                                       jnp.asarray(env.index.base_rot[1], jnp.float32))
-  if not (float(pos_err) < 0.005 and float(rot_err) < 0.05):
-    # Known since c29f1eb: robot.mat_to_quat mirrored this half-turn grasp orientation before, and IK
-    # from HOME reached the mirrored one; it stops 5 cm short of the true one (2026-12-21, CPU). The
-    # expert (which comes in from its pre-grasp pose) still succeeds (test_expert).
-    pytest.xfail(f"IK from HOME does not reach the untilted grasp: {float(pos_err):.4f} m, {float(rot_err):.4f} rad")
+  # As the expert's keyframes go: HOME -> the pre-grasp pose (behind and above) -> the grasp. (IK from
+  # HOME straight to this half-turn wrist orientation stops 5 cm short.)
+  c = task.config
+  pregrasp = pos - c["pregrasp_back"] * rot[:, 2] + jnp.array([0.0, 0.0, c["pregrasp_up"]])
+  base = (jnp.asarray(env.index.base_pos[1], jnp.float32), jnp.asarray(env.index.base_rot[1], jnp.float32))
+  q = jnp.asarray(robot.HOME_Q, jnp.float32)
+  for target in (pregrasp, pos):
+    q, pos_err, rot_err = robot.solve_ik(target, robot.mat_to_quat(rot), q, *base, env.config.controller.ik)
+  assert float(pos_err) < 0.005 and float(rot_err) < 0.05, (float(pos_err), float(rot_err))
   d.qpos[env.index.arm_qpos_adr[1]] = np.asarray(q)
   mujoco.mj_kinematics(m, d)
   table = m.geom("table").id
@@ -511,9 +513,6 @@ def test_rope_reset_shape(runner):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="known since c29f1eb (robot.mat_to_quat fixed, so random keyframes "
-                   "take other paths): with XLA's optimisations off (2026-12-21, this CPU) one connect "
-                   "stretched 59.6 mm in one keyframe, beyond RANDOM_CONNECT_TOL (35 mm); to re-examine")
 def test_rope_stays_connected_and_finite_under_random_substeps():
   """Issue 9: the rope stays connected (each segment's start within RANDOM_CONNECT_TOL of where the
   previous one ends in every keyframe, within CONNECT_TOL at the end: the connects are soft
@@ -670,8 +669,8 @@ def test_random_rarely_succeeds(runner):
   try:
     check_states(env, states, state, arms_in_table=False, objects_calm=False, floor_tol=FLOOR_IMPACT_TOL)
   except AssertionError as e:
-    known = [reason for parts, reason in TASKS[env.name].get("random_known_overlap", ())
-             if ("overlap" in str(e) or "in the floor" in str(e)) and all(part in str(e) for part in parts)]
+    known = [reason for parts, reason in TASKS[env.name].get("random_known_failures", ())
+             if all(part in str(e) for part in parts)]
     if not known:
       raise
     pytest.xfail(f"{known[0]}: {e}")

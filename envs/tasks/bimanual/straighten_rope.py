@@ -5,8 +5,13 @@ each a free body, the end of one tied to the start of the next by a `connect` eq
 constraint). Not a kinematic chain of ball joints: MJX on CPU took 377 ms per step for 11 capsules on
 ball joints alone (no contacts, batch 4) against 0.33 ms for 11 free capsules (2026-12-17), and 580 vs
 27 ms for the whole scene against bimanual_sweep_to_dustpan's. Its segments collide with the table,
-the floor, the grippers and the arms, not with each other (MJX evaluates every allowed pair at every
-substep; a rope lying on the table does not cross itself). The rope starts crumpled on the table in an
+the floor and the grippers (fingers and hands), not with each other (MJX evaluates every allowed pair
+at every substep; a rope lying on the table does not cross itself) nor with the arm links: a link has no
+contact with the table, so under random keyframes one pressed segments through the table top, where
+they stayed, the connects to the segments above stretched (2026-12-22, CPU, the random-substep test's
+random policy: seed 26, 58 mm from keyframe 21 to the end; seed 21, 60 mm for one keyframe). Known,
+not fixed: a finger can still do that (seed 27: a segment pressed through in keyframe 11, 58 mm
+stretched to the end; the arms' position servos have no force limit). The rope starts crumpled on the table in an
 S (its heading a sine of amplitude `wave` over one period, the S or its mirror image at random): its
 end segments lie on the line between them, along y, 0.16-0.23 m apart. Two square target zones
 (visual, on x/y slide joints) lie beyond the ends, the right arm's at -y, the left arm's at +y.
@@ -37,9 +42,10 @@ from envs.tasks import base
 
 T = scene_lib.TABLE_HEIGHT
 RIGHT, LEFT = robot.ARMS.index("right"), robot.ARMS.index("left")
-# Segments collide with all but each other (robot.COLLISION_CLASSES' "object" without OBJECT in the mask).
-_ROPE_CONTYPE = robot.OBJECT
-_ROPE_CONAFFINITY = robot.TABLE | robot.GRIPPER_R | robot.GRIPPER_L | robot.FLOOR | robot.BODY_R | robot.BODY_L
+# Segments collide with the table, the floor and the grippers only (robot.COLLISION_CLASSES: contype 0,
+# so only their own mask counts; not OBJECT: not each other, not BODY_*: not the arm links).
+_ROPE_CONTYPE = 0
+_ROPE_CONAFFINITY = robot.TABLE | robot.GRIPPER_R | robot.GRIPPER_L | robot.FLOOR
 _NATURAL_YAW = (math.pi / 2, -math.pi / 2)   # top-down yaw at which each arm's wrist sits mid-range
 
 
