@@ -5,6 +5,8 @@
 #
 # STAGE train:   train_speed at batch 4 in bf16, AnyBimanual-paper then its PerAct2-paper baseline
 #                (issue 6's overhead; AnyBimanual's paper compile alone takes > 3 minutes on an H100);
+#       train_official: the same with AnyBimanual's '+official' switches (a PerAct2-style backbone, as
+#                the official code whose 5% overhead issue 6 quotes);
 #       train_fp32: the same in fp32;
 #       train_b16: PerAct2-paper at batch 16, bf16 and fp32 (issue 5).
 #       sim:     demo_speed (100 demos of every task, 128 px) and eval_speed (small policy, all tasks,
@@ -34,6 +36,11 @@ case $stage in
       run "train_${kind}_b4_bf16" benchmarks.train_speed --kind "$kind" --variant paper --batch 4 \
         --precision bfloat16 --out "$out/train_${kind}_b4_bf16.json"
     done ;;
+  train_official)
+    run train_anybimanual_official_b4_bf16 benchmarks.train_speed --kind anybimanual \
+      --variant paper+official --batch 4 --precision bfloat16 --out "$out/train_anybimanual_official_b4_bf16.json"
+    run train_peract2_b4_bf16 benchmarks.train_speed --kind peract2 --variant paper --batch 4 \
+      --precision bfloat16 --out "$out/train_peract2_b4_bf16.json" ;;
   train_fp32)
     for kind in anybimanual peract2; do
       run "train_${kind}_b4_fp32" benchmarks.train_speed --kind "$kind" --variant paper --batch 4 \
@@ -57,5 +64,5 @@ case $stage in
     run task_success benchmarks.task_success --tasks "$tasks" --seeds 32 --batch-size 512 \
       --compile-workers 12 --json "$out/task_success.json" --progress-dir "$out/progress"
     tar -czf "$out/progress.tgz" -C "$out" progress && rm -rf "$out/progress" ;;
-  *) echo "unknown stage $stage (train, train_fp32, train_b16, sim, success)"; exit 2 ;;
+  *) echo "unknown stage $stage (train, train_official, train_fp32, train_b16, sim, success)"; exit 2 ;;
 esac
