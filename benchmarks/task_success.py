@@ -99,16 +99,16 @@ def code_fingerprint(task_module_file: str | os.PathLike | None = None) -> str:
   file, every file of the `anybimanual_jax` and `envs` packages (caches excluded) except the other
   tasks' modules; with `task_module_file` None, every task module too. A fix to one task therefore
   leaves the saved batches of the others valid."""
-  this = pathlib.Path(__file__)
+  this = pathlib.Path(__file__).resolve()
   files = [(this, this.parent.parent)]
   for package in (envs, evaluation):
-    root = pathlib.Path(package.__file__).parent
+    root = pathlib.Path(package.__file__).resolve().parent
     files += [(f, root.parent) for f in root.rglob("*")]
-  envs_root = pathlib.Path(envs.__file__).parent
+  envs_root = pathlib.Path(envs.__file__).resolve().parent
   left_out = set()
   if task_module_file is not None:
     task_files = _task_module_files(envs_root)
-    left_out = task_files - _imported_task_files(pathlib.Path(task_module_file), envs_root, task_files)
+    left_out = task_files - _imported_task_files(pathlib.Path(task_module_file).resolve(), envs_root, task_files)
   digest = hashlib.sha256()
   for path, anchor in sorted(files):
     if path.is_file() and "__pycache__" not in path.parts and path not in left_out:

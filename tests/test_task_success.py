@@ -4,6 +4,7 @@ The rollout is replaced by a fake (no MJX compile): these tests check which epis
 successes are counted, not the tasks (tests/test_tasks_*.py and the benchmark itself do that).
 """
 import json
+import pathlib
 import types
 
 import jax
@@ -101,6 +102,8 @@ def test_fingerprint_follows_the_task_and_the_task_modules_it_imports(monkeypatc
   monkeypatch.setattr(task_success, "envs", types.SimpleNamespace(__file__=str(tmp_path / "envs" / "__init__.py")))
   whole, of_b = task_success.code_fingerprint(), task_success.code_fingerprint(tasks / "b.py")
   assert whole != before and of_b != whole
+  monkeypatch.chdir(tmp_path)                                 # a relative path names the same module
+  assert task_success.code_fingerprint(pathlib.Path("envs/tasks/suite/b.py")) == of_b
 
   def changed(path, text):
     path.write_text(text)
