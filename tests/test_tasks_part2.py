@@ -1,7 +1,8 @@
 """Bimanual tasks of part 2 (issue 9): pick_plate, pick_laptop (pick_plate's expert on a hinged
 laptop), bimanual_sweep_to_dustpan (the unimanual sweep with a dustpan the other arm holds),
 put_in_fridge (a hinged door, then a bottle), take_out_tray (an oven whose shut door the right arm
-opens first, then both arms take the tray out) and straighten_rope (a chain of free capsules tied by connect equalities).
+opens first, then both arms take the tray out) and straighten_rope (a chain of free capsules tied by
+connect equalities).
 Success conditions on hand-set states, the fixtures at rest, random placement, and scripted-expert /
 no-op / random-keyframe episodes with physical plausibility checks.
 
@@ -445,8 +446,7 @@ def test_needs_the_tilt(runner):
   pos, rot = task.grasp_pose(mjx.put_data(m, d))
   # As the expert's keyframes go: HOME -> the pre-grasp pose (behind and above) -> the grasp. (IK from
   # HOME straight to this half-turn wrist orientation stops 5 cm short.)
-  c = task.config
-  pregrasp = pos - c["pregrasp_back"] * rot[:, 2] + jnp.array([0.0, 0.0, c["pregrasp_up"]])
+  pregrasp = task.pregrasp_position(pos, rot)
   base = (jnp.asarray(env.index.base_pos[1], jnp.float32), jnp.asarray(env.index.base_rot[1], jnp.float32))
   q = jnp.asarray(robot.HOME_Q, jnp.float32)
   for target in (pregrasp, pos):

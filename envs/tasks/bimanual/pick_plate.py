@@ -154,6 +154,12 @@ class PickPlate(base.Task):
     # TCP x = fingers x approach = -ex: the left wrist's natural turn for this pose.
     return point, jnp.stack([-ex, fingers, approach], axis=1)
 
+  def pregrasp_position(self, grasp_pos, grasp_rot):
+    """Where the left TCP waits before the grasp: `pregrasp_back` behind it along the approach
+    (the rotation's z axis) and `pregrasp_up` higher."""
+    c = self.config
+    return grasp_pos - c["pregrasp_back"] * grasp_rot[:, 2] + jnp.array([0.0, 0.0, c["pregrasp_up"]])
+
   def expert_action(self, data, info, k):
     c = self.config
     task = info["task"]
@@ -176,8 +182,7 @@ class PickPlate(base.Task):
 
     # Left: pinch the raised far edge.
     grasp, grasp_rot = self.grasp_pose(data)
-    approach = grasp_rot[:, 2]
-    pregrasp = grasp - c["pregrasp_back"] * approach + jnp.array([0.0, 0.0, c["pregrasp_up"]])
+    pregrasp = self.pregrasp_position(grasp, grasp_rot)
     # It waits at home during keyframe 0 (two lifted paths across the table at once would cross).
     left_pos = jnp.select([k == 0, k == 1, k == 2, k == 3], [tcp[1], pregrasp, grasp, tcp[1]],
                           tcp[1] + jnp.array([0.0, 0.0, c["lift"]]))

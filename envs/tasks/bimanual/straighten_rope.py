@@ -11,9 +11,11 @@ contact with the table, so under random keyframes one pressed segments through t
 they stayed, the connects to the segments above stretched (2026-12-22, CPU, the random-substep test's
 random policy: seed 26, 58 mm from keyframe 21 to the end; seed 21, 60 mm for one keyframe). Known,
 not fixed: a finger can still do that (seed 27: a segment pressed through in keyframe 11, 58 mm
-stretched to the end; the arms' position servos have no force limit). The rope starts crumpled on the table in an
-S (its heading a sine of amplitude `wave` over one period, the S or its mirror image at random): its
-end segments lie on the line between them, along y, 0.16-0.23 m apart. Two square target zones
+stretched to the end; the arms' position servos have no force limit).
+
+The rope starts crumpled on the table in an S (its heading a sine of amplitude `wave` over one period,
+the S or its mirror image at random): its end segments lie on the line between them, along y,
+0.16-0.23 m apart. Two square target zones
 (visual, on x/y slide joints) lie beyond the ends, the right arm's at -y, the left arm's at +y.
 
 Success: the centre of each end segment (`rope0`, the right arm's, and `rope{N-1}`, the left arm's)
