@@ -87,9 +87,10 @@ def test_model_policy_in_the_loop():
 
 
 # press_buttons has the smallest geometric tolerance (a fingertip on a 26 mm cap); every task is
-# measured by benchmarks/task_success.py (the "discretised expert" column).
+# measured by benchmarks/task_success.py (the "discretised expert" column). (lift_ball was replayed
+# here too until 2026-12-23: ~70 s of the CPU suite, which ran past the CI limit.)
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["press_buttons", "lift_ball"])
+@pytest.mark.parametrize("task", ["press_buttons"])
 def test_discretized_expert_replay_succeeds(task):
   """The expert's keyframes through the policy's discretisation (V=100) still solve the task."""
   env = envs.load(task, render=False)

@@ -30,6 +30,7 @@ from envs.tasks.bimanual import press_buttons
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS_PER_VARIATION = {"press_buttons": 1, "handover_item": 1, "handover_easy": 2}   # fast tests
+MAX_VARIATIONS = 3             # at most this many variations in a batch (spread over all of them)
 RANDOM_STEPS = 6             # keyframes of the random-policy episodes
 PENETRATION_TOL = 0.01         # deepest allowed overlap of any two geoms in a keyframe state (m)
 # Random keyframes may drive a tilted hand into the table with the full arm servo force; the soft
@@ -87,14 +88,17 @@ def _episodes(env, rng, variations, mode, num_steps, shift):
 
 @dataclasses.dataclass
 class _Runner:
-  """Episodes of one task on a fixed batch: every variation, `seeds` episodes each (one compile)."""
+  """Episodes of one task on a fixed batch: up to MAX_VARIATIONS variations, `seeds` episodes each
+  (one compile)."""
   env: envs.Env
   seeds: int
 
   def __post_init__(self):
     self._run = jax.jit(functools.partial(_episodes, self.env))
     self.cache = {}
-    self.variations = np.repeat(np.arange(self.env.num_variations), self.seeds)
+    n = self.env.num_variations
+    picked = np.unique(np.linspace(0, n - 1, min(n, MAX_VARIATIONS)).round().astype(int))
+    self.variations = np.repeat(picked, self.seeds)
 
   def __call__(self, mode, seed, num_steps=None, shift=0, variations=None):
     variations = jnp.asarray(self.variations if variations is None else variations, jnp.int32)

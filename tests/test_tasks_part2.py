@@ -8,9 +8,9 @@ no-op / random-keyframe episodes with physical plausibility checks.
 
 Structure and helpers as tests/test_tasks_sync.py (its episode runner, hand-set states and expert-path
 checks are reused): one module-scoped env per task (render=False, the task's own scene defaults) and
-ONE jitted episode runner with a fixed batch of test_tasks_sync.BATCH (4), the policy picked by a
+ONE jitted episode runner with a fixed batch of test_tasks_sync.BATCH (2), the policy picked by a
 traced index and the keyframe budget traced, so each task compiles once. The fast tests run the
-expert on 4 seeds (its planned paths checked for arm-arm / arm-table clearance and reach), the no-op
+expert on 2 seeds (its planned paths checked for arm-arm / arm-table clearance and reach), the no-op
 for 3 keyframes (it holds still: later keyframes change nothing) and the random policy for 6. The
 32-seed expert bar and whole-budget no-op / random episodes are measured by benchmarks/task_success.py
 (figures in the commit that registered the task), not here.
@@ -559,12 +559,13 @@ def test_initial_states_never_succeed_and_are_random(runner):
   spec = TASKS[env.name]
   state = _reset_states(runner)
   slots = range(-1, len(env.index.graspable_names))
+  success = jax.jit(jax.vmap(env.task.success))
   all_set = jax.tree.map(lambda x: jnp.ones_like(x) if x.dtype == bool else x, state.info["task"])
   for task_state in (state.info["task"], all_set):
     for held in [(a, b) for a in slots for b in slots]:
       info = {**state.info, "task": task_state,
               "held": jnp.broadcast_to(jnp.asarray(held, jnp.int32), (RESET_BATCH, 2))}
-      assert not np.asarray(jax.vmap(env.task.success)(state.data, info)).any(), held
+      assert not np.asarray(success(state.data, info)).any(), held
   bound = env.task.bound
   placed = np.asarray(state.data.xpos[:, [bound.body(n) for n in spec.get("placed", spec["bodies"])]])
   assert np.ptp(placed[:, :, 0], axis=0).min() > 0.02 and np.ptp(placed[:, :, 1], axis=0).min() > 0.02

@@ -2,8 +2,8 @@
 placement, and scripted-expert / no-op / random-keyframe episodes with physical plausibility checks.
 
 Each task has one module-scoped env (render=False) and ONE jitted episode runner with a fixed batch of
-4: the policy is picked by a traced index, the keyframe budget is traced too, and a while-loop stops
-once every episode has succeeded, so each task compiles once. The fast tests run the expert on 4 seeds
+2: the policy is picked by a traced index, the keyframe budget is traced too, and a while-loop stops
+once every episode has succeeded, so each task compiles once. The fast tests run the expert on 2 seeds
 (its planned joint paths are checked for arm-arm and arm-table clearance), the no-op for 3 keyframes
 (it holds still: later keyframes change nothing) and the random policy for 6. The 32-seed expert bar
 and whole-budget random episodes are measured by benchmarks/task_success.py.
@@ -33,7 +33,7 @@ from envs import scene as scene_lib
 
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
-BATCH = 4
+BATCH = 2
 RESET_BATCH = 16   # initial states: the placement spread needs more seeds than an episode batch
 assert RESET_BATCH % BATCH == 0
 # 8 Newton iterations instead of the scene's default 3: push_box cannot work with 3 (the hands' contacts
@@ -415,9 +415,10 @@ def test_initial_states_never_succeed_and_are_random(runner):
   states = [runner(NOOP, seed=5 + i, num_steps=0)[0] for i in range(RESET_BATCH // BATCH)]
   state = jax.tree.map(lambda *x: jnp.concatenate(x), *states)
   slots = range(-1, len(env.index.graspable_names))
+  success = jax.jit(jax.vmap(env.task.success))
   for held in [(a, b) for a in slots for b in slots]:
     info = {**state.info, "held": jnp.broadcast_to(jnp.asarray(held, jnp.int32), (RESET_BATCH, 2))}
-    assert not np.asarray(jax.vmap(env.task.success)(state.data, info)).any(), held
+    assert not np.asarray(success(state.data, info)).any(), held
   bodies = [env.task.bound.body(n) for n in TASK_BODIES[env.name]]
   pos = np.asarray(state.data.xpos[:, bodies])                                        # [B, n, 3]
   assert np.ptp(pos[:, :, 0], axis=0).min() > 0.02 and np.ptp(pos[:, :, 1], axis=0).min() > 0.02

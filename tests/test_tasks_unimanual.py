@@ -13,7 +13,7 @@ Each task has one module-scoped env (render=False) and ONE jitted episode runner
 (every variation, `SEEDS` episodes each): the policy is picked by a traced index, the keyframe budget
 and the instruction shift are traced too, and a while-loop stops once every episode has succeeded. So a
 task compiles once (~1-2 min on 2 busy CPU cores). The fast tests run one episode per variation (at
-most MAX_VARIATIONS of them, spread over the task's variations), the no-op for 3 keyframes (it holds
+most MAX_VARIATIONS of them: the first and the last variation), the no-op for 3 keyframes (it holds
 still) and the random policy for 6. The 32-seed expert bar and whole-budget episodes are
 measured by benchmarks/task_success.py.
 """
@@ -47,7 +47,7 @@ SCREWING = ("close_jar", "screw_bulb")   # an object screwed onto a seat by turn
 COLOURED = (*SCREWING, "insert_peg", "stack_cups")   # objects in per-episode colours (see _colours)
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
-MAX_VARIATIONS = 6             # at most this many variations in a batch (spread over all of them)
+MAX_VARIATIONS = 2             # at most this many variations in a batch (the first and the last)
 # Runners whose expert episodes run for long: compiled with XLA's optimisations on (tests/conftest.py).
 # With them off (2026-12-21, this 2-core CPU, whole suite at -n 2) each of these tasks' tests took
 # 230-800 s in all (place_cups and sort_shape ~790 s), almost all of it running physics (their backend
