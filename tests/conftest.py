@@ -11,11 +11,17 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # tiny batches for a few steps, so XLA's compile time dominates them on CPU: they compile with most of
 # XLA's optimisations off (`jax_disable_most_optimizations`: LLVM -O0 without its expensive passes;
 # floating point semantics unchanged). A test marked `xla_optimized` runs its programs for long
-# (hundreds of train steps) and compiles with the optimisations on. Measured on this 2-core CPU,
-# 2026-12-21 (whole suite, -n 2): optimisations off, an MJX task runner's backend compile ~35-50 s (vs
-# 110-210 s on), but test_overfit_two_tasks's 300 train steps took 1419 s (vs ~250 s on).
+# (hundreds of train steps, the task modules' episodes) and compiles with the optimisations on.
+# Measured on this 2-core CPU alone, 2026-12-23 (tests/test_tasks_unimanual's runner, batch 2, with the
+# fusion-emitter flag below): turn_tap's runner compiled in 18.8 s off / 25.5 s on and ran its 4
+# expert keyframes in 4.2 s off / 0.7 s on; stack_cups 23.8 s / 28.5 s and 12 keyframes 45.4 s / 12.2 s.
 # Subprocesses of the tests inherit the "off" default through the environment.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# XLA's CPU fusion emitters compile slower than its older loop emitters (same measurement: turn_tap's
+# runner 26.4-27.4 s -> 18.8-20.2 s off, stack_cups 43.9 s -> 28.5 s on, running as fast or faster).
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if FAST_COMPILE_FLAG not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAG}".strip()
 
 import jax
 import pytest
@@ -174,9 +180,6 @@ def pytest_collection_modifyitems(items):
     callspec = getattr(item, "callspec", None)
     param = callspec.params.get("runner") if callspec is not None else None
     item.add_marker(pytest.mark.xdist_group(xdist_group(item.module.__name__, param)))
-    # A module names the runners whose episodes run for long in XLA_OPTIMIZED_RUNNERS.
-    if param is not None and param in getattr(item.module, "XLA_OPTIMIZED_RUNNERS", ()):
-      item.add_marker(pytest.mark.xla_optimized)
 
 
 if __name__ == "__main__":

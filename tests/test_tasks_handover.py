@@ -27,6 +27,10 @@ from envs import rollout
 from envs import scene as scene_lib
 from envs.tasks.bimanual import press_buttons
 
+# MJX episodes: their run time outweighs the extra compile time of XLA's optimisations
+# (tests/conftest.py).
+pytestmark = pytest.mark.xla_optimized
+
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS_PER_VARIATION = {"press_buttons": 1, "handover_item": 1, "handover_easy": 2}   # fast tests

@@ -36,6 +36,10 @@ from test_tasks_sync import check_states as sync_check_states
 from test_tasks_sync import (BATCH, FLOOR_IMPACT_TOL, _all_states, _hand_set, _info,
                              _env, _quat_z, _Runner, check_expert_paths, closest_arm_approach)
 
+# MJX episodes: their run time outweighs the extra compile time of XLA's optimisations
+# (tests/conftest.py).
+pytestmark = pytest.mark.xla_optimized
+
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
 RESET_BATCH = 16           # initial states: the placement spread needs more seeds than an episode batch

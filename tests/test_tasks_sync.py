@@ -31,6 +31,10 @@ from envs import robot
 from envs import rollout
 from envs import scene as scene_lib
 
+# MJX episodes: their run time outweighs the extra compile time of XLA's optimisations
+# (tests/conftest.py).
+pytestmark = pytest.mark.xla_optimized
+
 TABLE = scene_lib.TABLE_HEIGHT
 EXPERT, NOOP, RANDOM = 0, 1, 2
 BATCH = 2

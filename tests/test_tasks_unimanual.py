@@ -38,6 +38,10 @@ from envs.tasks.unimanual import put_in_cupboard
 from envs.tasks.unimanual import put_in_safe
 from envs.tasks.unimanual import screw_bulb
 
+# MJX episodes: their run time outweighs the extra compile time of XLA's optimisations
+# (tests/conftest.py).
+pytestmark = pytest.mark.xla_optimized
+
 T = scene_lib.TABLE_HEIGHT
 TASKS = ("open_drawer", "slide_block", "sweep_to_dustpan", "meat_off_grill", "turn_tap", "push_buttons",
          "put_in_drawer", "drag_stick", "close_jar", "screw_bulb", "place_wine", "put_in_safe",
@@ -48,11 +52,6 @@ COLOURED = (*SCREWING, "insert_peg", "stack_cups")   # objects in per-episode co
 EXPERT, NOOP, RANDOM = 0, 1, 2
 SEEDS = 1                      # episodes per variation in a batch
 MAX_VARIATIONS = 2             # at most this many variations in a batch (the first and the last)
-# Runners whose expert episodes run for long: compiled with XLA's optimisations on (tests/conftest.py).
-# With them off (2026-12-21, this 2-core CPU, whole suite at -n 2) each of these tasks' tests took
-# 230-800 s in all (place_cups and sort_shape ~790 s), almost all of it running physics (their backend
-# compiles ~40 s).
-XLA_OPTIMIZED_RUNNERS = ("place_cups", "sort_shape", "stack_cups", "put_in_cupboard", "stack_blocks")
 PENETRATION_TOL = 0.01         # deepest allowed overlap of two geoms in a keyframe state (m)
 FIXTURE_TOL = 0.01             # how far a fixture (chest, tap, grill, target, dustpan) may be shoved (m)
 
