@@ -26,6 +26,7 @@ import envs
 from envs import rollout
 from envs import scene as scene_lib
 from envs.tasks.bimanual import press_buttons
+from test_tasks_unimanual import spread_variations
 
 # MJX episodes: their run time outweighs the extra compile time of XLA's optimisations
 # (tests/conftest.py).
@@ -100,9 +101,7 @@ class _Runner:
   def __post_init__(self):
     self._run = jax.jit(functools.partial(_episodes, self.env))
     self.cache = {}
-    n = self.env.num_variations
-    picked = np.unique(np.linspace(0, n - 1, min(n, MAX_VARIATIONS)).round().astype(int))
-    self.variations = np.repeat(picked, self.seeds)
+    self.variations = np.repeat(spread_variations(self.env.num_variations, MAX_VARIATIONS), self.seeds)
 
   def __call__(self, mode, seed, num_steps=None, shift=0, variations=None):
     variations = jnp.asarray(self.variations if variations is None else variations, jnp.int32)

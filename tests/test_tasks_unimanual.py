@@ -10,7 +10,7 @@ other-instruction-expert, no-op and random-keyframe episodes with physical plaus
 the expert of one task with the LEFT arm acting.
 
 Each task has one module-scoped env (render=False) and ONE jitted episode runner with a fixed batch
-(every variation, `SEEDS` episodes each): the policy is picked by a traced index, the keyframe budget
+(at most MAX_VARIATIONS variations, `SEEDS` episodes each): the policy is picked by a traced index, the keyframe budget
 and the instruction shift are traced too, and a while-loop stops once every episode has succeeded. So a
 task compiles once (~1-2 min on 2 busy CPU cores). The fast tests run one episode per variation (at
 most MAX_VARIATIONS of them: the first and the last variation), the no-op for 3 keyframes (it holds
@@ -100,6 +100,11 @@ def _episodes(env, rng, variations, mode, num_steps, shift):
   return state, trace, t, state.metrics["success"]
 
 
+def spread_variations(n: int, at_most: int) -> np.ndarray:
+  """At most `at_most` of the variations 0..n-1, spread evenly and always the first and the last."""
+  return np.unique(np.linspace(0, n - 1, min(n, at_most)).round().astype(int))
+
+
 @dataclasses.dataclass
 class _Runner:
   env: envs.Env
@@ -107,9 +112,7 @@ class _Runner:
 
   def __post_init__(self):
     self._run = jax.jit(functools.partial(_episodes, self.env))
-    n = self.env.num_variations
-    picked = np.unique(np.linspace(0, n - 1, min(n, MAX_VARIATIONS)).round().astype(int))
-    self.variations = np.repeat(picked, self.seeds)
+    self.variations = np.repeat(spread_variations(self.env.num_variations, MAX_VARIATIONS), self.seeds)
 
   def __call__(self, mode, seed, num_steps=None, shift=0):
     num_steps = self.env.episode_length if num_steps is None else num_steps
