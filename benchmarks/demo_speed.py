@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 import envs
 from anybimanual_jax import fileio
-from benchmarks import compile_pool
+from anybimanual_jax import compile_pool
 from envs import demos
 from experiments import generate_demos
 

@@ -30,7 +30,7 @@ from anybimanual_jax import fileio
 from anybimanual_jax.models import config as config_lib
 from anybimanual_jax.models import skill_manager
 from anybimanual_jax.training import train as train_lib
-from benchmarks import compile_pool
+from anybimanual_jax import compile_pool
 from experiments import evaluate
 from experiments.configs import common
 

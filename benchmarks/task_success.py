@@ -41,7 +41,7 @@ import numpy as np
 import envs
 from anybimanual_jax import evaluation
 from anybimanual_jax import fileio
-from benchmarks import compile_pool
+from anybimanual_jax import compile_pool
 from envs import demos
 from envs import rollout
 from experiments import generate_demos

@@ -17,6 +17,9 @@
   --data      demo root the run was trained on: the eval cameras then get the demos' image size
               (otherwise --image-size).
   --out       output directory (default RUN/eval/step_N).
+  --compile-workers N  tasks whose rollouts compile at once (threads; default 1). Compiling dominates
+              a short evaluation (one MJX rollout per task, minutes each on a GPU host), and XLA
+              compiles in parallel on a many-core host.
 
 Everything that can be checked is checked before anything is compiled: the run's config.json, the
 checkpoint (present, complete, parameter shapes matching the config, or a `--config` given here), the
@@ -44,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from anybimanual_jax import compile_pool
 from anybimanual_jax import evaluation
 from anybimanual_jax import fileio
 from anybimanual_jax import language
@@ -421,8 +425,10 @@ def parse_args(argv=None):
     parser.add_argument("--config", default=None,
                         help="optional path.py:variant the run must match (kind, arm, model fields)")
     parser.add_argument("--out", default=None, help="output directory (default RUN/eval/step_N)")
+    parser.add_argument("--compile-workers", type=int, default=1,
+                        help="tasks whose rollouts compile at once (threads)")
     args = parser.parse_args(argv)
-    for name in ("episodes", "batch", "image_size"):
+    for name in ("episodes", "batch", "image_size", "compile_workers"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.videos < 0 or (args.max_steps is not None and args.max_steps < 1):
@@ -432,6 +438,21 @@ def parse_args(argv=None):
 
 def default_out(run_dir: str, step: int) -> str:
     return os.path.join(run_dir, "eval", f"step_{step}")
+
+
+def compile_runners(tasks, envs_by_task: dict, policies: dict, batch: int, workers: int) -> dict:
+    """{task: the task's episode runner compiled for `batch` episodes}, `workers` tasks at a time."""
+    seeds = jnp.asarray(evaluation.evaluation_seeds(batch), jnp.int32)
+
+    def build(task):
+        runner = evaluation.make_runner(envs_by_task[task], policies[task])
+        compiled = runner.lower(seeds).compile()
+        return lambda s: compiled(runner.policy, s)
+
+    built = compile_pool.build_all({t: (lambda t=t: build(t)) for t in tasks}, workers)
+    for task, (_, seconds) in built.items():
+        print(f"  {task}: compiled in {seconds:.1f} s")
+    return {task: run for task, (run, _) in built.items()}
 
 
 def main(argv=None) -> dict:
@@ -456,26 +477,33 @@ def main(argv=None) -> dict:
                          "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
                          "date": datetime.datetime.now().isoformat(timespec="seconds"),
                          "seconds": {}, "files": {}}
+    task_envs = {t: make_env(t, config, size, args.max_steps) for t in tasks}
+    policies = {t: model_policy(config, params, *lang[t], acting_arm=task_envs[t].acting_arm,
+                                skill_bank=bank) for t in tasks}
+    runners = {}
+    if args.compile_workers > 1:
+        start = time.perf_counter()
+        runners = compile_runners(tasks, task_envs, policies, batch, args.compile_workers)
+        info["compile_seconds"] = time.perf_counter() - start
     for task in tasks:
         start = time.perf_counter()
-        env = make_env(task, config, size, args.max_steps)
-        policy = model_policy(config, params, *lang[task], acting_arm=env.acting_arm,
-                              skill_bank=bank)
+        env, policy, runner = task_envs[task], policies[task], runners.get(task)
         k = min(args.videos, batch)
         if k and k == batch:   # the first batch runs recorded: one compiled rollout if it is the only one
             recs, out = record_first_batch(env, policy, batch, args.episodes)
             if args.episodes > batch:
                 recs += evaluation.evaluate_task(env, policy, args.episodes - batch, batch,
-                                                 seed_offset=evaluation.EVAL_SEED_OFFSET + batch)
+                                                 seed_offset=evaluation.EVAL_SEED_OFFSET + batch,
+                                                 runner=runner)
             info["files"][task] = record_task(env, config, params, out, recs[:batch], lang[task],
                                               out_dir, bank)
         elif k:                # a separate recorded rollout of only the first k episodes (less memory)
-            recs = evaluation.evaluate_task(env, policy, args.episodes, batch)
+            recs = evaluation.evaluate_task(env, policy, args.episodes, batch, runner=runner)
             shown, out = record_first_batch(env, policy, k, k)
             info["files"][task] = record_task(env, config, params, out, shown, lang[task], out_dir,
                                               bank)
         else:
-            recs = evaluation.evaluate_task(env, policy, args.episodes, batch)
+            recs = evaluation.evaluate_task(env, policy, args.episodes, batch, runner=runner)
         records += recs
         rate = np.mean([r.success for r in recs])
         info["seconds"][task] = time.perf_counter() - start

@@ -15,7 +15,7 @@ beside the paper's numbers.
   --rows     comma-separated row ids to run (default all; `--rows list` prints them).
   --tasks    bimanual tasks (default all registered); --uni-tasks the unimanual pretraining tasks.
   --demos    demo counts per task (Table 1 default 20,100; Table 2 100; tiny 2).
-  --episodes, --batch, --max-steps, --videos  evaluation settings (experiments.evaluate).
+  --episodes, --batch, --max-steps, --videos, --compile-workers  evaluation settings (experiments.evaluate).
   --set KEY=VALUE  overrides for every training run (repeatable), e.g. train.num_steps=2000.
   --dry-run  print the plan (rows, runs, what is done) and exit.
 
@@ -184,6 +184,7 @@ def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, ta
         step, total = sweep_lib.trained_step(run)
     if not sweep_lib.evaluated(run, step, args.episodes):
         argv = ["--run", run, "--episodes", str(args.episodes), "--batch", str(args.batch),
+                "--compile-workers", str(args.compile_workers),
                 "--videos", str(args.videos), "--data", data, "--lang", os.path.join(args.out, "lang"),
                 "--image-size", str(args.image_size)]
         if args.max_steps:
@@ -286,6 +287,7 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=None)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--videos", type=int, default=0)
+    p.add_argument("--compile-workers", type=int, default=1, help="evaluation: tasks compiled at once")
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--demo-batch", type=int, default=32, help="expert episodes per generation batch")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

@@ -11,7 +11,7 @@ results table across runs.
   --set      extra overrides applied to every run (`key=value`, repeatable; e.g. a shorter schedule).
   --init-from / --freeze-backbone   passed to experiments.train (AnyBimanual / PerAct2 + pretraining).
   --tasks, --lang, --encoder        passed to experiments.train; evaluation uses the run's tasks.
-  --episodes, --batch, --max-steps, --videos, --image-size   passed to experiments.evaluate.
+  --episodes, --batch, --max-steps, --videos, --image-size, --compile-workers   passed to experiments.evaluate.
   --devices  'sequential' (default: one run after another in this process) or 'per-run' (one run per
              local GPU at a time, each a subprocess with CUDA_VISIBLE_DEVICES=i; --num-devices, default
              the GPUs `nvidia-smi -L` lists).
@@ -166,7 +166,8 @@ def train_argv(args, spec: RunSpec) -> list[str]:
 def eval_argv(args, spec: RunSpec) -> list[str]:
     argv = ["--run", spec.dir, "--episodes", str(args.episodes), "--batch", str(args.batch),
             "--videos", str(args.videos), "--data", args.data, "--lang", args.lang,
-            "--encoder", args.encoder, "--image-size", str(args.image_size)]
+            "--encoder", args.encoder, "--image-size", str(args.image_size),
+            "--compile-workers", str(args.compile_workers)]
     if args.max_steps:
         argv += ["--max-steps", str(args.max_steps)]
     return argv
@@ -360,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=50)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--videos", type=int, default=0)
+    p.add_argument("--compile-workers", type=int, default=1, help="evaluation: tasks compiled at once")
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--devices", default="sequential", choices=("sequential", "per-run"))
     p.add_argument("--num-devices", type=int, default=0, help="per-run: devices (0 = nvidia-smi)")

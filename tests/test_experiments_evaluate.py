@@ -55,6 +55,13 @@ def test_evaluate_cli_writes_tables_videos_and_figures(tiny_run, tiny_demo_root,
     assert z["steps"].tolist() == [e["steps"] for e in episodes]
     assert z["translation_index"].shape == (3, 2, 2, 3)   # T + 1 frames, 2 arms, 2 episodes, xyz
     assert "skill_weights" not in z.files                 # PerAct2 has no skill manager
+  # The same episodes through the rollouts compiled ahead of time in a thread pool (no recording).
+  pooled = evaluate.main(["--run", run, "--episodes", "2", "--batch", "2", "--max-steps", "2",
+                          "--compile-workers", "2", "--data", tiny_demo_root, "--lang", lang,
+                          "--out", str(tmp_path / "pooled")])
+  assert pooled["info"]["compile_seconds"] > 0
+  assert [(r.seed, r.steps, r.success) for r in pooled["records"]] == [
+      (e["seed"], e["steps"], e["success"]) for e in episodes]
 
 
 def _no_compile(monkeypatch):
