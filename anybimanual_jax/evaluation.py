@@ -153,15 +153,18 @@ def as_pytree_policy(policy) -> jax.tree_util.Partial:
 
 
 class Runner(NamedTuple):
-  """`runner(seeds [B]) -> rollout dict`; `runner.lower(seeds)` lowers it (benchmarks compile it)."""
+  """`runner(seeds [B]) -> rollout dict`; `runner.compile(B)` compiles it ahead of time."""
   fn: Callable          # jitted (policy, seeds) -> rollout dict
   policy: jax.tree_util.Partial
 
   def __call__(self, seeds):
     return self.fn(self.policy, seeds)
 
-  def lower(self, seeds):
-    return self.fn.lower(self.policy, seeds)
+  def compile(self, batch_size: int) -> Callable:
+    """The runner compiled for `batch_size` episodes: `(seeds [B] int32) -> rollout dict`."""
+    seeds = jnp.asarray(evaluation_seeds(batch_size), jnp.int32)
+    compiled = self.fn.lower(self.policy, seeds).compile()
+    return lambda s: compiled(self.policy, s)
 
 
 def make_runner(env, policy, num_steps: int | None = None) -> Runner:

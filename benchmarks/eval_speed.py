@@ -73,8 +73,7 @@ def main(argv=None) -> dict:
         tokens = jax.random.normal(jax.random.key(2), (nv, m.lang_len, m.lang_dim))
         mask = jnp.ones((nv, m.lang_len), bool)
         policy = evaluate.model_policy(config, params, tokens, mask, env.acting_arm, bank)
-        runner = evaluation.make_runner(env, policy)
-        return functools.partial(runner.lower(seeds).compile(), runner.policy)
+        return evaluation.make_runner(env, policy).compile(args.batch)
 
     compiled = compile_pool.build_all({t: functools.partial(compile_task, t) for t in tasks},
                                       args.compile_workers)

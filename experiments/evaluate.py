@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import os
 import sys
@@ -442,14 +443,10 @@ def default_out(run_dir: str, step: int) -> str:
 
 def compile_runners(tasks, envs_by_task: dict, policies: dict, batch: int, workers: int) -> dict:
     """{task: the task's episode runner compiled for `batch` episodes}, `workers` tasks at a time."""
-    seeds = jnp.asarray(evaluation.evaluation_seeds(batch), jnp.int32)
-
     def build(task):
-        runner = evaluation.make_runner(envs_by_task[task], policies[task])
-        compiled = runner.lower(seeds).compile()
-        return lambda s: compiled(runner.policy, s)
+        return evaluation.make_runner(envs_by_task[task], policies[task]).compile(batch)
 
-    built = compile_pool.build_all({t: (lambda t=t: build(t)) for t in tasks}, workers)
+    built = compile_pool.build_all({t: functools.partial(build, t) for t in tasks}, workers)
     for task, (_, seconds) in built.items():
         print(f"  {task}: compiled in {seconds:.1f} s")
     return {task: run for task, (run, _) in built.items()}
@@ -480,15 +477,17 @@ def main(argv=None) -> dict:
     task_envs = {t: make_env(t, config, size, args.max_steps) for t in tasks}
     policies = {t: model_policy(config, params, *lang[t], acting_arm=task_envs[t].acting_arm,
                                 skill_bank=bank) for t in tasks}
+    k = min(args.videos, batch)
+    # The recorded first batch compiles its own rollout; the plain runner serves every other batch.
+    needs_runner = not (k == batch and args.episodes <= batch)
     runners = {}
-    if args.compile_workers > 1:
+    if args.compile_workers > 1 and needs_runner:
         start = time.perf_counter()
         runners = compile_runners(tasks, task_envs, policies, batch, args.compile_workers)
         info["compile_seconds"] = time.perf_counter() - start
     for task in tasks:
         start = time.perf_counter()
         env, policy, runner = task_envs[task], policies[task], runners.get(task)
-        k = min(args.videos, batch)
         if k and k == batch:   # the first batch runs recorded: one compiled rollout if it is the only one
             recs, out = record_first_batch(env, policy, batch, args.episodes)
             if args.episodes > batch:
