@@ -12,6 +12,10 @@
 #       sim:     demo_speed (100 demos of every task, 128 px) and eval_speed (small policy, all tasks,
 #                100 episodes x 25 keyframes; the paper policy on one task), tasks compiled 12
 #                at a time.
+#       eval:    eval_speed: the full protocol (AnyBimanual-small, every bimanual task, 100 episodes
+#                x 25 keyframes in one batch, 64 px as the small runs), cold then again with JAX's
+#                persistent compilation cache warm; AnyBimanual-paper on TASKS' first task (128 px,
+#                batch 50), compiled beside the small one and timed after it.
 #       success: task_success, every task, 32 seeds per variation and policy.
 # TASKS (sim and success; default all) is a suite name or comma-separated task names: compiling all 30
 # tasks takes most of a call, so these stages are run a part at a time.
@@ -58,11 +62,24 @@ case $stage in
     run eval_speed_paper benchmarks.eval_speed --config experiments/configs/peract2.py:paper \
       --tasks lift_ball --batch 50 --episodes 100 --image-size 128 --max-steps 25 \
       --json "$out/eval_speed_paper.json" ;;
+  eval)
+    export JAX_COMPILATION_CACHE_DIR=/tmp/anybimanual_eval_cache
+    paper_task=${tasks%%,*}; [ "$paper_task" = all ] && paper_task=lift_ball
+    small=(benchmarks.eval_speed --config experiments/configs/anybimanual.py:small --tasks all --batch 100
+           --episodes 100 --image-size 64 --max-steps 25 --repeats 0 --compile-workers 12)
+    paper=(benchmarks.eval_speed --config experiments/configs/anybimanual.py:paper --tasks "$paper_task"
+           --batch 50 --episodes 100 --image-size 128 --max-steps 25 --repeats 1)
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "$(left)" python3 -m "${paper[@]}" --compile-only > "$out/eval_speed_paper_compile.log" 2>&1 &
+    paper_pid=$!
+    run eval_speed_small "${small[@]}" --json "$out/eval_speed_small.json"
+    wait "$paper_pid"; echo "== paper compile exit $?"; tail -n 3 "$out/eval_speed_paper_compile.log"
+    run eval_speed_paper "${paper[@]}" --json "$out/eval_speed_paper.json"
+    run eval_speed_small_warm "${small[@]}" --json "$out/eval_speed_small_warm.json" ;;
   success)
     # Every finished batch is saved under progress/ (one file per task), packed into one archive at
     # the end since a call returns at most 8 files.
     run task_success benchmarks.task_success --tasks "$tasks" --seeds 32 --batch-size 512 \
       --compile-workers 12 --json "$out/task_success.json" --progress-dir "$out/progress"
     tar -czf "$out/progress.tgz" -C "$out" progress && rm -rf "$out/progress" ;;
-  *) echo "unknown stage $stage (train, train_official, train_fp32, train_b16, sim, success)"; exit 2 ;;
+  *) echo "unknown stage $stage (train, train_official, train_fp32, train_b16, sim, eval, success)"; exit 2 ;;
 esac
