@@ -29,7 +29,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import envs
 from anybimanual_jax import evaluation
 from anybimanual_jax import fileio
 from anybimanual_jax.models import config as config_lib
