@@ -160,11 +160,32 @@ class Runner(NamedTuple):
   def __call__(self, seeds):
     return self.fn(self.policy, seeds)
 
-  def compile(self, batch_size: int) -> Callable:
-    """The runner compiled for `batch_size` episodes: `(seeds [B] int32) -> rollout dict`."""
-    seeds = jnp.asarray(evaluation_seeds(batch_size), jnp.int32)
-    compiled = self.fn.lower(self.policy, seeds).compile()
-    return lambda s: compiled(self.policy, s)
+  def compile(self, batch_size: int) -> "Runner":
+    """The runner compiled for `batch_size` episodes (seeds [B] int32). The policy's arrays may be
+    `jax.ShapeDtypeStruct`s: the program depends only on their shapes and dtypes, so it can be
+    compiled before the parameters exist and given them later (`with_policy_arrays`)."""
+    seeds = jax.ShapeDtypeStruct((batch_size,), jnp.int32)
+    return Runner(self.fn.lower(self.policy, seeds).compile(), self.policy)
+
+  def with_policy_arrays(self, *args) -> "Runner":
+    """The same runner with the policy's array arguments replaced (same pytree structure, shapes and
+    dtypes; checked, naming the first leaf that differs)."""
+    old = jax.tree_util.tree_flatten_with_path(self.policy.args)[0]
+    new = jax.tree_util.tree_flatten_with_path(args)[0]
+    old_paths = [jax.tree_util.keystr(k) for k, _ in old]
+    new_paths = [jax.tree_util.keystr(k) for k, _ in new]
+    if old_paths != new_paths:
+      missing = sorted(set(old_paths) - set(new_paths)) or sorted(set(new_paths) - set(old_paths))
+      raise ValueError(f"policy arrays differ in structure from the compiled runner's (first "
+                       f"difference: {(missing or [new_paths])[0]})")
+    for (path, a), (_, b) in zip(old, new):
+      if (tuple(a.shape), jnp.dtype(a.dtype)) != (tuple(jnp.shape(b)), jnp.result_type(b)):
+        raise ValueError(f"policy array {jax.tree_util.keystr(path)} is {jnp.result_type(b)}"
+                         f"{list(jnp.shape(b))}; the runner was compiled for {jnp.dtype(a.dtype)}"
+                         f"{list(a.shape)}")
+    leaves = [b for _, b in new]
+    args = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(self.policy.args), leaves)
+    return self._replace(policy=jax.tree_util.Partial(self.policy.func, *args))
 
 
 def make_runner(env, policy, num_steps: int | None = None) -> Runner:

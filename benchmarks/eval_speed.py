@@ -31,22 +31,10 @@ import numpy as np
 
 from anybimanual_jax import evaluation
 from anybimanual_jax import fileio
-from anybimanual_jax.models import config as config_lib
 from anybimanual_jax.models import skill_manager
-from anybimanual_jax.training import train as train_lib
 from anybimanual_jax import compile_pool
 from experiments import evaluate
 from experiments.configs import common
-
-
-def random_params(config, bank):
-    """Fresh parameters of the config's model (one observation of batch 1; jitted init)."""
-    module = train_lib.build_model(config)
-    obs = config_lib.observation_spec(config.model, 1, num_arms=2 if evaluate.is_bimanual(config) else 1)
-    obs = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
-    init = jax.jit(lambda o, b: module.init(jax.random.key(0), *evaluate._test_inputs(o, config, b),
-                                            deterministic=True)["params"])
-    return init(obs, bank)
 
 
 def main(argv=None) -> dict:
@@ -70,7 +58,7 @@ def main(argv=None) -> dict:
     bank = None
     if texts:
         bank = skill_manager.random_skill_bank(jax.random.key(1), len(texts), m.lang_len, m.lang_dim)
-    params = random_params(config, bank)
+    params = evaluate.init_params(config, bank)
     seeds = jnp.asarray(evaluation.evaluation_seeds(args.batch), jnp.int32)
 
     def compile_task(task):

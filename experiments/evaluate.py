@@ -19,7 +19,9 @@
   --out       output directory (default RUN/eval/step_N).
   --compile-workers N  tasks whose rollouts compile at once (threads; default 1). Compiling dominates
               a short evaluation (one MJX rollout per task, minutes each on a GPU host), and XLA
-              compiles in parallel on a many-core host.
+              compiles in parallel on a many-core host. The rollouts are compiled from the run's
+              config alone (`compile_rollouts`; the parameters are bound after), so a caller can
+              compile them while the run trains: experiments.reproduce does.
 
 Everything that can be checked is checked before anything is compiled: the run's config.json, the
 checkpoint (present, complete, parameter shapes matching the config, or a `--config` given here), the
@@ -41,7 +43,7 @@ import json
 import os
 import sys
 import time
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -441,18 +443,72 @@ def default_out(run_dir: str, step: int) -> str:
     return os.path.join(run_dir, "eval", f"step_{step}")
 
 
-def compile_runners(tasks, envs_by_task: dict, policies: dict, batch: int, workers: int) -> dict:
-    """{task: the task's episode runner compiled for `batch` episodes}, `workers` tasks at a time."""
+class CompiledRollouts(NamedTuple):
+    """Every task's rollout compiled for a config's parameter shapes (`compile_rollouts`)."""
+    signature: tuple          # `eval_signature` of the config they were compiled for
+    settings: tuple           # (batch, max_steps, image size)
+    runners: dict             # {task: evaluation.Runner, its policy's parameters abstract}
+
+
+def eval_signature(config) -> tuple:
+    """What a rollout's program depends on in a run's config (not the training schedule or data)."""
+    return (config.kind, config.arm, config.model, config.anybimanual, tuple(config.data.cameras),
+            tuple(config.data.bounds))
+
+
+def init_params(config, skill_bank=None, abstract: bool = False):
+    """The config's model parameters freshly initialised (seed 0; jitted), or with `abstract` as
+    `jax.ShapeDtypeStruct`s (nothing is computed)."""
+    module = train_lib.build_model(config)
+    obs = config_lib.observation_spec(config.model, 1, num_arms=2 if is_bimanual(config) else 1)
+    obs = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
+    init = lambda o, b: module.init(jax.random.key(0), *_test_inputs(o, config, b),
+                                    deterministic=True)["params"]
+    if abstract:
+        return jax.eval_shape(init, obs, skill_bank)
+    return jax.jit(init)(obs, skill_bank)
+
+
+def compile_rollouts(config, tasks, lang: dict, skill_bank, size: tuple[int, int],
+                     max_steps: Optional[int], batch: int, workers: int = 1) -> CompiledRollouts:
+    """Compiles every task's rollout for `batch` episodes, `workers` tasks at a time (threads), from
+    the config alone: the parameters come later (`bind`), so this can run while the run trains.
+    `lang, skill_bank` as `task_language` returns them."""
+    params = init_params(config, skill_bank, abstract=True)
+
     def build(task):
-        return evaluation.make_runner(envs_by_task[task], policies[task]).compile(batch)
+        env = make_env(task, config, size, max_steps)
+        policy = model_policy(config, params, *lang[task], acting_arm=env.acting_arm,
+                              skill_bank=skill_bank)
+        return evaluation.make_runner(env, policy).compile(batch)
 
     built = compile_pool.build_all({t: functools.partial(build, t) for t in tasks}, workers)
     for task, (_, seconds) in built.items():
         print(f"  {task}: compiled in {seconds:.1f} s")
-    return {task: run for task, (run, _) in built.items()}
+    return CompiledRollouts(eval_signature(config), (batch, max_steps, tuple(size)),
+                            {task: runner for task, (runner, _) in built.items()})
 
 
-def main(argv=None) -> dict:
+def bind(compiled: CompiledRollouts, config, params, lang: dict, tasks, batch: int,
+         max_steps: Optional[int], size) -> dict:
+    """{task: runner with the run's parameters} from rollouts compiled ahead; a config or setting
+    they were not compiled for is an error (they would run another program)."""
+    if compiled.signature != eval_signature(config):
+        raise ValueError("the rollouts compiled ahead were compiled for another config (kind, arm, "
+                         "model, anybimanual, data.cameras or data.bounds differ from the run's)")
+    if compiled.settings != (batch, max_steps, tuple(size)):
+        raise ValueError(f"the rollouts compiled ahead are for (batch, max_steps, image size) "
+                         f"{compiled.settings}, this evaluation has {(batch, max_steps, tuple(size))}")
+    missing = [t for t in tasks if t not in compiled.runners]
+    if missing:
+        raise ValueError(f"no rollouts compiled ahead for tasks {missing}")
+    return {t: compiled.runners[t].with_policy_arrays(params, *(jnp.asarray(x) for x in lang[t]))
+            for t in tasks}
+
+
+def main(argv=None, compiled: Optional[CompiledRollouts] = None) -> dict:
+    """`compiled`: the tasks' rollouts compiled ahead (`compile_rollouts`, e.g. while the run
+    trained; experiments.reproduce does), used in place of compiling them here."""
     args = parse_args(argv)
     given = None
     if args.config:
@@ -481,9 +537,14 @@ def main(argv=None) -> dict:
     # The recorded first batch compiles its own rollout; the plain runner serves every other batch.
     needs_runner = not (k == batch and args.episodes <= batch)
     runners = {}
-    if args.compile_workers > 1 and needs_runner:
+    info["compiled_ahead"] = compiled is not None and needs_runner
+    if info["compiled_ahead"]:
+        runners = bind(compiled, config, params, lang, tasks, batch, args.max_steps, size)
+    elif args.compile_workers > 1 and needs_runner:
         start = time.perf_counter()
-        runners = compile_runners(tasks, task_envs, policies, batch, args.compile_workers)
+        compiled = compile_rollouts(config, tasks, lang, bank, size, args.max_steps, batch,
+                                    args.compile_workers)
+        runners = bind(compiled, config, params, lang, tasks, batch, args.max_steps, size)
         info["compile_seconds"] = time.perf_counter() - start
     for task in tasks:
         start = time.perf_counter()

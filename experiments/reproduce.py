@@ -16,6 +16,8 @@ beside the paper's numbers.
   --tasks    bimanual tasks (default all registered); --uni-tasks the unimanual pretraining tasks.
   --demos    demo counts per task (Table 1 default 20,100; Table 2 100; tiny 2).
   --episodes, --batch, --max-steps, --videos, --compile-workers  evaluation settings (experiments.evaluate).
+             With --compile-workers > 1, each row's evaluation rollouts compile in a background
+             thread (that many tasks at a time) while the row pretrains and trains.
   --set KEY=VALUE  overrides for every training run (repeatable), e.g. train.num_steps=2000.
   --dry-run  print the plan (rows, runs, what is done) and exit.
 
@@ -36,6 +38,7 @@ RLBench2 / CoppeliaSim; ours come from this repository's MJX tasks and are not d
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
 import dataclasses
 import importlib.util
@@ -167,20 +170,54 @@ def stage_pretrain(args, variant: str, extra: dict) -> str:
     return run
 
 
-def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, tasks,
-                     init_from: Optional[str]) -> dict:
-    """Trains (unless finished) and evaluates (unless done) one row x demos -> its results rows."""
+def _train_overrides(entry: dict, extra: dict) -> dict:
+    return {**extra, **dict(entry["row"].overrides), "data.max_episodes": str(entry["demos"])}
+
+
+def _config_spec(entry: dict, variant: str) -> str:
+    return os.path.join(CONFIG_DIR, f"{entry['row'].config}:{variant}")
+
+
+def compile_ahead(args, entry: dict, variant: str, extra: dict, data: str, tasks,
+                  init_from: Optional[str]):
+    """The row's evaluation rollouts compiled from its config alone (experiments.evaluate's
+    `compile_rollouts`), to run in a thread while the row (pretrains and) trains; None when its
+    evaluation would not use them (already evaluated, or one recorded batch per task)."""
     from experiments import evaluate
     from experiments import train as train_cli
-    row, run = entry["row"], entry["dir"]
+    batch = min(args.batch, args.episodes)
+    step, total = sweep_lib.trained_step(entry["dir"])
+    if step is not None and step == total and sweep_lib.evaluated(entry["dir"], step, args.episodes):
+        return None
+    if args.videos >= batch and args.episodes <= batch:
+        return None
+    overrides = [f"{k}={v}" for k, v in _train_overrides(entry, extra).items()]
+    config = train_cli.make_config(_config_spec(entry, variant), overrides, init_from)
+    config = config.replace(data=dataclasses.replace(config.data, tasks=tuple(tasks)))
+    lang, bank = evaluate.task_language(tasks, config, os.path.join(args.out, "lang"))
+    size = evaluate.image_size(data, tasks, args.image_size)
+    print(f"  compiling {len(tasks)} evaluation rollout(s) of {entry['row'].id} ahead, "
+          f"{args.compile_workers} at a time", flush=True)
+    return evaluate.compile_rollouts(config, tasks, lang, bank, size, args.max_steps, batch,
+                                     args.compile_workers)
+
+
+def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, tasks,
+                     init_from: Optional[str], ahead=None) -> dict:
+    """Trains (unless finished) and evaluates (unless done) one row x demos -> its results rows.
+    `ahead`: a future of `compile_ahead`, used for the evaluation if it compiled for the run's
+    config (else the evaluation compiles its own)."""
+    from anybimanual_jax.training import train as train_lib
+    from experiments import evaluate
+    from experiments import train as train_cli
+    run = entry["dir"]
     step, total = sweep_lib.trained_step(run)
     if step is None or step < total:
-        overrides = {**extra, **dict(row.overrides), "data.max_episodes": str(entry["demos"])}
-        argv = ["--config", os.path.join(CONFIG_DIR, f"{row.config}:{variant}"), "--data", data,
+        argv = ["--config", _config_spec(entry, variant), "--data", data,
                 "--tasks", ",".join(tasks), "--lang", os.path.join(args.out, "lang"), "--out", run]
         if init_from:
             argv += ["--init-from", init_from]
-        train_cli.main(argv + [f"--config.{k}={v}" for k, v in overrides.items()])
+        train_cli.main(argv + [f"--config.{k}={v}" for k, v in _train_overrides(entry, extra).items()])
         step, total = sweep_lib.trained_step(run)
     if not sweep_lib.evaluated(run, step, args.episodes):
         argv = ["--run", run, "--episodes", str(args.episodes), "--batch", str(args.batch),
@@ -189,7 +226,17 @@ def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, ta
                 "--image-size", str(args.image_size)]
         if args.max_steps:
             argv += ["--max-steps", str(args.max_steps)]
-        evaluate.main(argv)
+        compiled = None
+        if ahead is not None:
+            try:
+                compiled = ahead.result()
+            except Exception as err:   # an optimisation only: the evaluation compiles its own
+                print(f"  compiling ahead failed ({type(err).__name__}: {err}); compiling now")
+            stored = train_lib.read_config(run)
+            if compiled is not None and compiled.signature != evaluate.eval_signature(stored):
+                print("  the rollouts compiled ahead do not match the run's config; compiling now")
+                compiled = None
+        evaluate.main(argv, compiled)
     with open(os.path.join(sweep_lib.eval_dir(run, step), "results.json")) as f:
         return {"step": step, "rows": json.load(f)}
 
@@ -340,6 +387,19 @@ def main(argv=None) -> dict:
     if todo:
         stage_demos(data, tasks, max(e["demos"] for e in todo), args.image_size, "bimanual",
                     args.demo_batch)
+    # Each row's evaluation rollouts compile in a thread while the row (pretrains and) trains:
+    # compiling them takes minutes per round of tasks, as long as a short training run.
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    aheads = {}
+
+    def start_ahead(e):
+        if args.compile_workers > 1 and id(e) not in aheads:
+            init_from = os.path.join(args.out, "pretrain") if e["row"].pretrained else None
+            aheads[id(e)] = pool.submit(compile_ahead, args, e, args.variant, extra, data, tasks,
+                                        init_from)
+
+    if todo:
+        start_ahead(todo[0])
     pretrained = None
     if any(e["row"].pretrained for e in todo):
         try:
@@ -352,12 +412,15 @@ def main(argv=None) -> dict:
     for e in todo:
         print(f"== {e['row'].label}, {e['demos']} demos -> {e['dir']}", flush=True)
         try:
+            start_ahead(e)
             e["result"] = stage_train_eval(args, e, args.variant, extra, data, tasks,
-                                           pretrained if e["row"].pretrained else None)
+                                           pretrained if e["row"].pretrained else None,
+                                           aheads.pop(id(e), None))
             e["status"] = "done"
         except (ValueError, FileNotFoundError, FloatingPointError) as err:
             e["status"] = f"failed: {type(err).__name__}: {err}"
             print(f"== {e['row'].label}: {e['status']}", flush=True)
+    pool.shutdown(wait=False, cancel_futures=True)
     rows = table_rows(entries)
     path = write_table(args.out, args.table, args.variant, rows, tasks, args.episodes)
     print(open(path).read())

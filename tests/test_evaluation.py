@@ -86,6 +86,24 @@ def test_model_policy_in_the_loop():
   assert [r.variation for r in records] == [s % nv for s in evaluation.evaluation_seeds(3)]
 
 
+def test_runner_policy_arrays_are_replaced_only_by_same_shapes():
+  """`Runner.with_policy_arrays`: the parameters a runner was compiled for (here abstract) are swapped
+  for others of the same structure, shapes and dtypes; anything else is an error naming the leaf."""
+  abstract = {"w": jax.ShapeDtypeStruct((2, 3), jnp.float32)}
+  tokens = jnp.zeros((1, 4, 5))
+  policy = jax.tree_util.Partial(lambda params, tok, env, state, rng: None, abstract, tokens)
+  runner = evaluation.Runner(fn=lambda p, s: p.args[0]["w"], policy=policy)
+  bound = runner.with_policy_arrays({"w": jnp.ones((2, 3))}, tokens)
+  assert bound.policy.func is policy.func
+  assert float(bound(jnp.zeros(2, jnp.int32)).sum()) == 6.0
+  with pytest.raises(ValueError, match=r"\['w'\] is float32\[3, 2\]"):
+    runner.with_policy_arrays({"w": jnp.ones((3, 2))}, tokens)
+  with pytest.raises(ValueError, match=r"int32.*compiled for float32"):
+    runner.with_policy_arrays({"w": jnp.ones((2, 3), jnp.int32)}, tokens)
+  with pytest.raises(ValueError, match="structure"):
+    runner.with_policy_arrays({"v": jnp.ones((2, 3))}, tokens)
+
+
 # press_buttons has the smallest geometric tolerance (a fingertip on a 26 mm cap); every task is
 # measured by benchmarks/task_success.py (the "discretised expert" column). (lift_ball was replayed
 # here too until 2026-12-23: ~70 s of the CPU suite, which ran past the CI limit.)

@@ -5,6 +5,7 @@ import json
 import os
 import shutil
 
+import jax
 import numpy as np
 import pytest
 from PIL import Image
@@ -59,9 +60,31 @@ def test_evaluate_cli_writes_tables_videos_and_figures(tiny_run, tiny_demo_root,
   pooled = evaluate.main(["--run", run, "--episodes", "2", "--batch", "2", "--max-steps", "2",
                           "--compile-workers", "2", "--data", tiny_demo_root, "--lang", lang,
                           "--out", str(tmp_path / "pooled")])
-  assert pooled["info"]["compile_seconds"] > 0
+  assert pooled["info"]["compile_seconds"] > 0 and not pooled["info"]["compiled_ahead"]
   assert [(r.seed, r.steps, r.success) for r in pooled["records"]] == [
       (e["seed"], e["steps"], e["success"]) for e in episodes]
+
+
+def test_rollouts_compiled_ahead_must_match_the_run(tiny_run):
+  """Rollouts compiled ahead (from a config, before training) serve only the evaluation they were
+  compiled for: the same program-relevant config, batch, keyframe budget, image size and tasks."""
+  from anybimanual_jax.training import train as train_lib
+  run, _ = tiny_run
+  config = train_lib.read_config(run)
+  compiled = evaluate.CompiledRollouts(evaluate.eval_signature(config), (2, 2, (16, 16)), {})
+  with pytest.raises(ValueError, match=r"no rollouts compiled ahead for tasks \['handover_easy'\]"):
+    evaluate.bind(compiled, config, None, {}, [TASK], 2, 2, (16, 16))
+  with pytest.raises(ValueError, match=r"\(batch, max_steps, image size\) \(2, 2, \(16, 16\)\)"):
+    evaluate.bind(compiled, config, None, {}, [TASK], 4, 2, (16, 16))
+  other = config.replace(data=dataclasses.replace(config.data, bounds=(-1, -1, 0, 1, 1, 2)))
+  with pytest.raises(ValueError, match="another config"):
+    evaluate.bind(compiled, other, None, {}, [TASK], 2, 2, (16, 16))
+  # The training schedule and data are not part of the program.
+  trained_longer = config.replace(train=dataclasses.replace(config.train, num_steps=98),
+                                  data=dataclasses.replace(config.data, max_episodes=1))
+  assert evaluate.eval_signature(trained_longer) == compiled.signature
+  shapes = evaluate.init_params(config, abstract=True)
+  assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree_util.tree_leaves(shapes))
 
 
 def _no_compile(monkeypatch):

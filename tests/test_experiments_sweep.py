@@ -162,9 +162,13 @@ def test_reproduce_tiny_table1_end_to_end(tiny_demo_root, tmp_path):
     shutil.copytree(os.path.join(tiny_demo_root, TASK), out / sub / TASK)
   result = reproduce.main(["--table", "1", "--variant", "tiny", "--out", str(out), "--tasks", TASK,
                            "--uni-tasks", TASK, "--rows", "peract_anybimanual,peract_lf_anybimanual",
-                           "--episodes", "1", "--batch", "1", "--max-steps", "1"])
+                           "--episodes", "1", "--batch", "1", "--max-steps", "1",
+                           "--compile-workers", "2"])
   rows = {r["row"]: r for r in result["rows"]}
   assert rows["peract_anybimanual"]["status"] == "done", rows["peract_anybimanual"]["status"]
+  # --compile-workers > 1: the evaluation rollouts compiled (from the config) while the row trained.
+  info = json.load(open(out / "runs" / "peract_anybimanual_2demos" / "eval" / "step_4" / "eval_info.json"))
+  assert info["compiled_ahead"]
   assert rows["peract_anybimanual"]["step"] == 4
   assert 0.0 <= rows["peract_anybimanual"]["average"] <= 1.0
   assert rows["peract_lf_anybimanual"]["status"].startswith("skipped")
