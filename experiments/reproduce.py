@@ -20,6 +20,9 @@ beside the paper's numbers.
              thread (that many tasks at a time) while the row pretrains and trains.
   --set KEY=VALUE  overrides for every training run (repeatable), e.g. train.num_steps=2000.
   --dry-run  print the plan (rows, runs, what is done) and exit.
+  --table-only  write the table from the evaluations already under --out (each run's latest step
+             evaluated with --episodes) and run nothing: for rows run in separate calls or on other
+             machines whose run directories (without checkpoints) were gathered into one --out.
 
 Layout of --out: demos/ (bimanual demos, the largest count; runs with fewer use the first N
 episodes, data.max_episodes), demos_uni/ and pretrain/ (the unimanual PerAct, for the rows that
@@ -168,6 +171,19 @@ def stage_pretrain(args, variant: str, extra: dict) -> str:
                 "--lang", os.path.join(args.out, "lang"), "--out", run]
         pretrain_unimanual.main(argv + [f"--config.{k}={v}" for k, v in extra.items()])
     return run
+
+
+def latest_evaluation(run: str, episodes: int) -> Optional[dict]:
+    """{'step', 'rows'} of the run's latest checkpoint step evaluated with `episodes` episodes per
+    task (RUN/eval/step_N/), or None."""
+    root = os.path.join(run, "eval")
+    steps = sorted((int(d[len("step_"):]) for d in (os.listdir(root) if os.path.isdir(root) else ())
+                    if d.startswith("step_") and d[len("step_"):].isdigit()), reverse=True)
+    for step in steps:
+        if sweep_lib.evaluated(run, step, episodes):
+            with open(os.path.join(sweep_lib.eval_dir(run, step), "results.json")) as f:
+                return {"step": step, "rows": json.load(f)}
+    return None
 
 
 def _train_overrides(entry: dict, extra: dict) -> dict:
@@ -339,6 +355,7 @@ def parse_args(argv=None):
     p.add_argument("--demo-batch", type=int, default=32, help="expert episodes per generation batch")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--dry-run", action="store_true")
+    p.add_argument("--table-only", action="store_true")
     args = p.parse_args(argv)
     d = VARIANT_DEFAULTS[args.variant]
     for name in ("uni_demos", "episodes", "batch", "image_size", "max_steps"):
@@ -376,6 +393,16 @@ def main(argv=None) -> dict:
         print(f"  {e['row'].label:28s} {e['demos']:4d} demos  [{state}]")
     if args.dry_run:
         return {"entries": entries}
+    if args.table_only:
+        for e in entries:
+            found = None if e["skip"] else latest_evaluation(e["dir"], args.episodes)
+            e["result"] = found
+            e["status"] = (f"skipped: {e['skip']}" if e["skip"] else
+                           "done" if found else f"not evaluated ({args.episodes} episodes)")
+        rows = table_rows(entries)
+        path = write_table(args.out, args.table, args.variant, rows, tasks, args.episodes)
+        print(open(path).read())
+        return {"entries": entries, "rows": rows, "table": path}
     os.makedirs(args.out, exist_ok=True)
     todo = [e for e in entries if not e["skip"]]
     for e in entries:

@@ -152,6 +152,28 @@ def test_reproduce_table_layout_with_paper_numbers(tmp_path):
   assert "| PerAct2 | 100 | 25.0 | — | — | 25.0 | 14.67 |" in md2
 
 
+def test_reproduce_table_only_gathers_existing_evaluations(tmp_path):
+  """--table-only: the table from run directories gathered into one --out (no checkpoints), the
+  latest step evaluated with --episodes; nothing is trained or evaluated."""
+  out = tmp_path / "t1"
+  rows = [{"name": TASK, "kind": "task", "success": 0.5, "ci_low": 0.2, "ci_high": 0.8, "episodes": 4},
+          {"name": "Average", "kind": "average", "success": 0.5}]
+  for step, episodes, success in ((2, 4, 0.25), (4, 4, 0.5), (6, 2, 1.0)):
+    d = out / "runs" / "peract2_2demos" / "eval" / f"step_{step}"
+    d.mkdir(parents=True)
+    (d / "eval_info.json").write_text(json.dumps({"episodes": episodes}))
+    (d / "results.json").write_text(json.dumps(
+        [dict(r, success=success) for r in rows]))
+  result = reproduce.main(["--table", "1", "--variant", "tiny", "--out", str(out), "--tasks", TASK,
+                           "--rows", "peract2,peract_lf", "--episodes", "4", "--table-only"])
+  by_row = {r["row"]: r for r in result["rows"]}
+  assert by_row["peract2"]["step"] == 4 and by_row["peract2"]["average"] == 0.5
+  assert by_row["peract_lf"]["status"] == "not evaluated (4 episodes)"
+  md = (out / "table1.md").read_text()
+  assert "| PerAct2 | 2 | 50.0 | 50.0 | — |" in md
+  assert not (out / "demos").exists()
+
+
 @pytest.mark.slow
 def test_reproduce_tiny_table1_end_to_end(tiny_demo_root, tmp_path):
   """demos (resumed from the fixture's) -> unimanual pretraining -> AnyBimanual transferred from it ->
