@@ -15,7 +15,7 @@
 #       eval:    eval_speed: the full protocol (AnyBimanual-small, every bimanual task, 100 episodes
 #                x 25 keyframes in one batch, 64 px as the small runs), cold then again with JAX's
 #                persistent compilation cache warm; AnyBimanual-paper on TASKS' first task (128 px,
-#                batch 50), compiled beside the small one and timed after it.
+#                batch 50), after the small one (compiled beside it, it ran out of GPU memory).
 #       success: task_success, every task, 32 seeds per variation and policy.
 # TASKS (sim and success; default all) is a suite name or comma-separated task names: compiling all 30
 # tasks takes most of a call, so these stages are run a part at a time.
@@ -69,10 +69,7 @@ case $stage in
            --episodes 100 --image-size 64 --max-steps 25 --repeats 0 --compile-workers 12)
     paper=(benchmarks.eval_speed --config experiments/configs/anybimanual.py:paper --tasks "$paper_task"
            --batch 50 --episodes 100 --image-size 128 --max-steps 25 --repeats 1)
-    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "$(left)" python3 -m "${paper[@]}" --compile-only > "$out/eval_speed_paper_compile.log" 2>&1 &
-    paper_pid=$!
     run eval_speed_small "${small[@]}" --json "$out/eval_speed_small.json"
-    wait "$paper_pid"; echo "== paper compile exit $?"; tail -n 3 "$out/eval_speed_paper_compile.log"
     run eval_speed_paper "${paper[@]}" --json "$out/eval_speed_paper.json"
     run eval_speed_small_warm "${small[@]}" --json "$out/eval_speed_small_warm.json" ;;
   success)

@@ -181,9 +181,14 @@ def latest_evaluation(run: str, episodes: int) -> Optional[dict]:
                     if d.startswith("step_") and d[len("step_"):].isdigit()), reverse=True)
     for step in steps:
         if sweep_lib.evaluated(run, step, episodes):
-            with open(os.path.join(sweep_lib.eval_dir(run, step), "results.json")) as f:
-                return {"step": step, "rows": json.load(f)}
+            return evaluation_result(run, step)
     return None
+
+
+def evaluation_result(run: str, step: int) -> dict:
+    """{'step', 'rows'}: the run's results table at `step` (RUN/eval/step_N/results.json)."""
+    with open(os.path.join(sweep_lib.eval_dir(run, step), "results.json")) as f:
+        return {"step": step, "rows": json.load(f)}
 
 
 def _train_overrides(entry: dict, extra: dict) -> dict:
@@ -253,8 +258,7 @@ def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, ta
                 print("  the rollouts compiled ahead do not match the run's config; compiling now")
                 compiled = None
         evaluate.main(argv, compiled)
-    with open(os.path.join(sweep_lib.eval_dir(run, step), "results.json")) as f:
-        return {"step": step, "rows": json.load(f)}
+    return evaluation_result(run, step)
 
 
 # ---------------------------------------------------------------------------------------------------
