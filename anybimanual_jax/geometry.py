@@ -137,7 +137,7 @@ def voxel_channels(num_features: int = 3) -> int:
 
 
 def voxelize(points, features, valid=None, bounds=SCENE_BOUNDS, voxel_size: int = 100) -> jax.Array:
-  """Scatters a point cloud into a voxel grid with one segment-sum.
+  """Scatters a point cloud into a voxel grid (a point count, then one scatter of the means).
 
   Args:
     points: [..., N, 3] world positions (metres). Leading dims are batch dims.
@@ -176,21 +176,26 @@ def voxelize(points, features, valid=None, bounds=SCENE_BOUNDS, voxel_size: int 
   keep = valid & points_in_bounds(points, bounds)
   ijk = point_to_voxel_index(points, bounds, voxel_size)
   flat = (ijk[..., 0] * voxel_size + ijk[..., 1]) * voxel_size + ijk[..., 2]
-  # One scatter for the whole batch: offset each batch element's ids; dropped points go to id nb * nv,
-  # which segment_sum drops (out of range).
+  # The whole batch as one flat grid of nb * nv voxels: offset each batch element's ids; dropped
+  # points go to id nb * nv, which the scatters drop (out of range).
   offset = (jnp.arange(nb, dtype=jnp.int32) * nv).reshape(batch_shape + (1,))
   seg = jnp.where(keep, flat + offset, nb * nv).reshape(-1)
-  data = jnp.concatenate([points, features, jnp.ones(points.shape[:-1] + (1,), jnp.float32)], -1)
-  sums = jax.ops.segment_sum(data.reshape(nb * n, -1), seg, num_segments=nb * nv)
-  sums = sums.reshape(batch_shape + (voxel_size,) * 3 + (3 + num_features + 1,))
-
-  count = sums[..., -1:]
-  means = sums[..., :-1] / jnp.maximum(count, 1.0)
-  occupancy = (count > 0).astype(jnp.float32)
+  # Each point adds (xyz, features) / count to its voxel, so the grid is written once: the constant
+  # channels (index) are its initial value and the means are scattered straight into it, instead of
+  # summing into a separate grid and dividing that (two more full-grid passes, the cost at V = 100).
+  count = jax.ops.segment_sum(jnp.ones(seg.shape, jnp.float32), seg, num_segments=nb * nv)
+  point_weight = jnp.where(keep.reshape(-1),
+                           1.0 / jnp.maximum(jnp.take(count, seg, mode="clip"), 1.0), 0.0)
+  data = jnp.concatenate([points, features], -1).reshape(nb * n, 3 + num_features)
   r = jnp.arange(voxel_size, dtype=jnp.float32) / max(voxel_size - 1, 1)
-  index = jnp.stack(jnp.meshgrid(r, r, r, indexing="ij"), axis=-1)
-  index = jnp.broadcast_to(index, batch_shape + index.shape)
-  return jnp.concatenate([means, index, occupancy], axis=-1)
+  index = jnp.stack(jnp.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(nv, 3)
+  channels = 3 + num_features + 3 + 1
+  init = jnp.concatenate([jnp.zeros((nv, 3 + num_features), jnp.float32), index,
+                          jnp.zeros((nv, 1), jnp.float32)], -1)
+  grid = jnp.broadcast_to(init, (nb, nv, channels)).reshape(nb * nv, channels)
+  grid = grid.at[seg, :3 + num_features].add(data * point_weight[:, None], mode="drop")
+  grid = grid.at[seg, channels - 1].set(1.0, mode="drop")                     # occupancy
+  return grid.reshape(batch_shape + (voxel_size,) * 3 + (channels,))
 
 
 def voxelize_cameras(points, rgb, valid, bounds=SCENE_BOUNDS, voxel_size: int = 100) -> jax.Array:
