@@ -41,6 +41,7 @@ import datetime
 import functools
 import json
 import os
+import shutil
 import sys
 import time
 from typing import NamedTuple, Optional
@@ -506,6 +507,49 @@ def bind(compiled: CompiledRollouts, config, params, lang: dict, tasks, batch: i
             for t in tasks}
 
 
+TASKS_DIR = "tasks"   # per-task results of an evaluation in progress, removed when it completes
+
+
+def eval_settings(step: int, episodes: int, batch: int, max_steps: Optional[int], size,
+                  videos: int) -> dict:
+    """What an evaluation's per-task results depend on, as JSON values: a task finished by an
+    interrupted evaluation is reused only under the same settings."""
+    return {"step": int(step), "episodes": int(episodes), "batch": int(batch),
+            "max_steps": None if max_steps is None else int(max_steps),
+            "image_size": [int(x) for x in size], "videos": int(videos),
+            "seed_offset": int(evaluation.EVAL_SEED_OFFSET)}
+
+
+def _task_file(out_dir: str, task: str) -> str:
+    return os.path.join(out_dir, TASKS_DIR, f"{task}.json")
+
+
+def finished_tasks(out_dir: str, settings: dict) -> dict:
+    """{task: saved} for the tasks that an interrupted evaluation into `out_dir` finished under the
+    same `settings` (OUT/tasks/<task>.json, written as each task ends); other files are ignored."""
+    folder = os.path.join(out_dir, TASKS_DIR)
+    done = {}
+    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        if not name.endswith(".json"):
+            continue
+        try:
+            with open(os.path.join(folder, name)) as f:
+                saved = json.load(f)
+        except (OSError, ValueError):
+            continue
+        if isinstance(saved, dict) and saved.get("settings") == settings and "task" in saved:
+            done[saved["task"]] = saved
+    return done
+
+
+def save_task(out_dir: str, task: str, settings: dict, records, seconds: float, files) -> None:
+    """One task's episodes, written (atomically) as soon as it is evaluated, so that an evaluation
+    cut short resumes after its last finished task."""
+    saved = {"task": task, "settings": settings, "seconds": seconds, "files": files,
+             "records": [r._asdict() for r in records]}
+    fileio.atomic_write_text(_task_file(out_dir, task), json.dumps(saved) + "\n")
+
+
 def main(argv=None, compiled: Optional[CompiledRollouts] = None) -> dict:
     """`compiled`: the tasks' rollouts compiled ahead (`compile_rollouts`, e.g. while the run
     trained; experiments.reproduce does), used in place of compiling them here."""
@@ -530,23 +574,38 @@ def main(argv=None, compiled: Optional[CompiledRollouts] = None) -> dict:
                          "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
                          "date": datetime.datetime.now().isoformat(timespec="seconds"),
                          "seconds": {}, "files": {}}
-    task_envs = {t: make_env(t, config, size, args.max_steps) for t in tasks}
-    policies = {t: model_policy(config, params, *lang[t], acting_arm=task_envs[t].acting_arm,
-                                skill_bank=bank) for t in tasks}
     k = min(args.videos, batch)
+    settings = eval_settings(step, args.episodes, batch, args.max_steps, size, k)
+    done = finished_tasks(out_dir, settings)
+    todo = [t for t in tasks if t not in done]
+    if done:
+        print(f"  resuming: {len(tasks) - len(todo)} of {len(tasks)} task(s) already evaluated "
+              f"({out_dir}/{TASKS_DIR})")
+    task_envs = {t: make_env(t, config, size, args.max_steps) for t in todo}
+    policies = {t: model_policy(config, params, *lang[t], acting_arm=task_envs[t].acting_arm,
+                                skill_bank=bank) for t in todo}
     # The recorded first batch compiles its own rollout; the plain runner serves every other batch.
-    needs_runner = not (k == batch and args.episodes <= batch)
+    needs_runner = bool(todo) and not (k == batch and args.episodes <= batch)
     runners = {}
     info["compiled_ahead"] = compiled is not None and needs_runner
     if info["compiled_ahead"]:
-        runners = bind(compiled, config, params, lang, tasks, batch, args.max_steps, size)
+        runners = bind(compiled, config, params, lang, todo, batch, args.max_steps, size)
     elif args.compile_workers > 1 and needs_runner:
         start = time.perf_counter()
-        compiled = compile_rollouts(config, tasks, lang, bank, size, args.max_steps, batch,
+        compiled = compile_rollouts(config, todo, lang, bank, size, args.max_steps, batch,
                                     args.compile_workers)
-        runners = bind(compiled, config, params, lang, tasks, batch, args.max_steps, size)
+        runners = bind(compiled, config, params, lang, todo, batch, args.max_steps, size)
         info["compile_seconds"] = time.perf_counter() - start
     for task in tasks:
+        if task in done:
+            recs = [evaluation.EpisodeRecord(**r) for r in done[task]["records"]]
+            records += recs
+            info["seconds"][task] = done[task]["seconds"]
+            if done[task]["files"]:
+                info["files"][task] = done[task]["files"]
+            print(f"  {task}: {100 * np.mean([r.success for r in recs]):.1f}% of {len(recs)} "
+                  f"(saved by an earlier call)")
+            continue
         start = time.perf_counter()
         env, policy, runner = task_envs[task], policies[task], runners.get(task)
         if k and k == batch:   # the first batch runs recorded: one compiled rollout if it is the only one
@@ -567,12 +626,14 @@ def main(argv=None, compiled: Optional[CompiledRollouts] = None) -> dict:
         records += recs
         rate = np.mean([r.success for r in recs])
         info["seconds"][task] = time.perf_counter() - start
+        save_task(out_dir, task, settings, recs, info["seconds"][task], info["files"].get(task))
         print(f"  {task}: {100 * rate:.1f}% of {len(recs)} ({info['seconds'][task]:.1f} s)")
     header = (f"# {config.kind}/{config.variant} at step {step}\n\nrun `{args.run}`, {args.episodes} "
               f"episodes per task (seeds from {evaluation.EVAL_SEED_OFFSET}), "
               f"{info['device']}, {info['date']}")
     rows = evaluation.write_results(out_dir, records, header=header)
     fileio.atomic_write_text(os.path.join(out_dir, INFO_FILE), json.dumps(info, indent=1) + "\n")
+    shutil.rmtree(os.path.join(out_dir, TASKS_DIR), ignore_errors=True)   # complete: results.json
     print(evaluation.markdown_table(rows))
     print(f"results in {out_dir}")
     return {"rows": rows, "records": records, "out": out_dir, "info": info}

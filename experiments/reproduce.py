@@ -215,8 +215,15 @@ def compile_ahead(args, entry: dict, variant: str, extra: dict, data: str, tasks
     overrides = [f"{k}={v}" for k, v in _train_overrides(entry, extra).items()]
     config = train_cli.make_config(_config_spec(entry, variant), overrides, init_from)
     config = config.replace(data=dataclasses.replace(config.data, tasks=tuple(tasks)))
-    lang, bank = evaluate.task_language(tasks, config, os.path.join(args.out, "lang"))
     size = evaluate.image_size(data, tasks, args.image_size)
+    if total is not None:   # an evaluation cut short: the tasks it finished are not run again
+        settings = evaluate.eval_settings(total, args.episodes, batch, args.max_steps, size,
+                                          min(args.videos, batch))
+        done = evaluate.finished_tasks(sweep_lib.eval_dir(entry["dir"], total), settings)
+        tasks = [t for t in tasks if t not in done]
+        if not tasks:
+            return None
+    lang, bank = evaluate.task_language(tasks, config, os.path.join(args.out, "lang"))
     print(f"  compiling {len(tasks)} evaluation rollout(s) of {entry['row'].id} ahead, "
           f"{args.compile_workers} at a time", flush=True)
     return evaluate.compile_rollouts(config, tasks, lang, bank, size, args.max_steps, batch,

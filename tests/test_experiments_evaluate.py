@@ -94,6 +94,53 @@ def _no_compile(monkeypatch):
   monkeypatch.setattr(evaluate, "make_env", fail)
 
 
+def test_evaluation_cut_short_resumes_after_its_last_finished_task(tiny_run, tiny_demo_root,
+                                                                   tmp_path, monkeypatch):
+  """Each task's episodes are saved as it ends (OUT/tasks/<task>.json); a rerun with the same settings
+  reuses them without building or running the task again, and a complete evaluation removes them."""
+  run, lang = tiny_run
+  out = str(tmp_path / "eval")
+  argv = ["--run", run, "--episodes", "2", "--batch", "2", "--max-steps", "2",
+          "--data", tiny_demo_root, "--lang", lang, "--out", out]
+
+  def interrupted(*args, **kwargs):
+    raise KeyboardInterrupt
+  with monkeypatch.context() as m:
+    m.setattr(evaluation, "write_results", interrupted)   # cut short after the last task
+    with pytest.raises(KeyboardInterrupt):
+      evaluate.main(argv)
+  assert not os.path.exists(os.path.join(out, evaluate.RESULTS_FILE))
+  with open(os.path.join(out, evaluate.TASKS_DIR, f"{TASK}.json")) as f:
+    saved = json.load(f)
+  assert [r["seed"] for r in saved["records"]] == list(evaluation.evaluation_seeds(2))
+  assert saved["settings"]["episodes"] == 2 and saved["settings"]["image_size"] == [16, 16]
+
+  tasks_dir = os.path.join(out, evaluate.TASKS_DIR)
+  shutil.copytree(tasks_dir, tmp_path / "saved")
+  # Other settings (3 episodes): the saved task is not reused, so its env is built again.
+  with monkeypatch.context() as m:
+    _no_compile(m)
+    with pytest.raises(AssertionError, match="env was built"):
+      evaluate.main([a if a != "2" else "3" for a in argv[:4]] + argv[4:])
+  # A temporary or unreadable file beside it is ignored.
+  with open(os.path.join(tasks_dir, f".{TASK}.json.1.ab.tmp"), "w") as f:
+    f.write('{"task": ')
+  assert list(evaluate.finished_tasks(out, saved["settings"])) == [TASK]
+  assert evaluate.finished_tasks(out, {**saved["settings"], "step": 2}) == {}
+
+  def not_again(*args, **kwargs):
+    raise AssertionError("a finished task was run again")
+  with monkeypatch.context() as m:
+    _no_compile(m)
+    m.setattr(evaluation, "evaluate_task", not_again)
+    result = evaluate.main(argv)
+  assert [r._asdict() for r in result["records"]] == saved["records"]
+  with open(os.path.join(out, evaluate.RESULTS_FILE)) as f:
+    rows = {r["name"]: r for r in json.load(f)}
+  assert rows[TASK]["episodes"] == 2
+  assert not os.path.exists(tasks_dir)
+
+
 def test_evaluate_missing_or_incomplete_checkpoint(tiny_run, tmp_path, monkeypatch):
   run, lang = tiny_run
   _no_compile(monkeypatch)
