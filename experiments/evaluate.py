@@ -32,7 +32,9 @@ Outputs in --out: results.md / results.csv / results.json (per task: successes, 
 rate and 95% Wilson interval; the groups Long / Generalized / Sync and the average over tasks),
 episodes.jsonl (task, seed, variation, steps, success per episode), eval_info.json (run, step, kind,
 tasks, settings, device, seconds per task), videos/<task>_seed<S>.gif, figures/<task>_heatmap.png,
-introspection/<task>.npz (see `record_task`).
+introspection/<task>.npz (see `record_task`). While it runs, each finished task's episodes are in
+tasks/<task>.json: an evaluation cut short (a crash, a device call's time limit) and run again with the
+same settings resumes after its last finished task; the folder is removed when results.json is written.
 """
 from __future__ import annotations
 
