@@ -1,5 +1,6 @@
 """experiments.sweep and experiments.reproduce: plans (dry runs, names, skips), the tables, and tiny
 end-to-end runs on the CPU (slow)."""
+import argparse
 import json
 import os
 import shutil
@@ -128,6 +129,30 @@ def test_reproduce_plan_and_skips(tmp_path, capsys, monkeypatch):
   assert len(reproduce.plan(2, "small", (100,), None, {}, str(tmp_path))) == 5
   with pytest.raises(ValueError, match="--rows"):
     reproduce.plan(1, "tiny", (2,), ["nope"], {}, str(tmp_path))
+
+
+def test_reproduce_compiles_ahead_only_the_tasks_left_to_evaluate(tmp_path, monkeypatch):
+  """A row whose evaluation was cut short (tasks saved under eval/step_N/tasks/) compiles ahead only
+  the tasks it did not finish, and nothing when it finished them all."""
+  from experiments import evaluate
+  entry = reproduce.plan(1, "tiny", (2,), ["peract2"], {}, str(tmp_path))[0]
+  args = argparse.Namespace(batch=2, episodes=2, videos=0, max_steps=2, image_size=16,
+                            compile_workers=2, out=str(tmp_path))
+  monkeypatch.setattr(reproduce.sweep_lib, "trained_step", lambda run: (4, 4))
+  monkeypatch.setattr(evaluate, "task_language", lambda tasks, config, lang: ({}, None))
+  compiled = []
+  monkeypatch.setattr(evaluate, "compile_rollouts",
+                      lambda config, tasks, *a: compiled.append(list(tasks)) or "rollouts")
+  settings = evaluate.eval_settings(4, 2, 2, 2, (16, 16), 0)
+  out_dir = reproduce.sweep_lib.eval_dir(entry["dir"], 4)
+  evaluate.save_task(out_dir, "press_buttons", settings, [], 1.0, None)
+  tasks = ["handover_easy", "press_buttons"]
+  assert reproduce.compile_ahead(args, entry, "tiny", {}, None, tasks, None) == "rollouts"
+  evaluate.save_task(out_dir, "handover_easy", {**settings, "episodes": 3}, [], 1.0, None)
+  assert reproduce.compile_ahead(args, entry, "tiny", {}, None, tasks, None) == "rollouts"
+  evaluate.save_task(out_dir, "handover_easy", settings, [], 1.0, None)
+  assert reproduce.compile_ahead(args, entry, "tiny", {}, None, tasks, None) is None
+  assert compiled == [["handover_easy"], ["handover_easy"]]
 
 
 def test_reproduce_table_layout_with_paper_numbers(tmp_path):
