@@ -12,7 +12,8 @@
 # TASKS (default lift_ball,push_box,handover_easy; `all` = every bimanual task). Each row is one
 # reproduce process; with two rows the processes share the GPU (each under half of its memory). A row
 # compiles its evaluation rollouts while it trains (reproduce with --compile-workers > 1).
-# Every stage resumes, so a call cut short by SECONDS (default 540) is continued by the next one. When
+# Every stage resumes (an evaluation after its last finished task), so a call cut short by SECONDS
+# (default 540) is continued by the next one on the same machine (ROOT kept). When
 # every row is done, a last reproduce writes ROOT/table1.md. Rows run in separate calls: gather their
 # run directories into one ROOT and write the table with `experiments.reproduce ... --table-only`.
 # Logs: ROOT/logs/.
