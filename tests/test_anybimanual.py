@@ -6,6 +6,7 @@ model-kind registry does not exist yet).
 Everything runs on the `tiny` config; paper sizes are only traced through `jax.eval_shape`. Compiled
 functions are shared through module-level caches / session fixtures (2 CPU cores).
 """
+import dataclasses
 import functools
 
 import jax
@@ -13,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+import flax.linen as nn
 from flax import traverse_util
 
 from anybimanual_jax import language
@@ -219,6 +221,44 @@ def test_shapes_and_aux(cfg, inputs, full):
     # the two arms see the same instruction but get their own weights and outputs
     assert not np.allclose(aux["skill_weights"][0], aux["skill_weights"][1])
     assert not np.allclose(out.rotation[0], out.rotation[1])
+
+
+def _skill_manager_calls(fn):
+    """[(module, args, output)] of the SkillManager calls made while running fn()."""
+    calls = []
+
+    def record(next_fun, args, kwargs, context):
+        out = next_fun(*args, **kwargs)
+        if isinstance(context.module, sm.SkillManager) and context.method_name == "__call__":
+            calls.append((context.module.clone(parent=None), args, out))
+        return out
+    with nn.intercept_methods(record):
+        result = fn()
+    return calls, result
+
+
+def test_shared_skill_manager_runs_both_arms_as_one_batch(cfg, inputs, full):
+    """The shared manager sees both arms as one batch of 2B, right arm first; each half's outputs are
+    the manager's on that arm's inputs alone. Per-arm managers run once each, on B samples."""
+    obs, bank = inputs
+    model, variables, _ = full
+    assert cfg.shared_skill_manager
+    calls, (_, aux) = _skill_manager_calls(lambda: model.apply(variables, obs))
+    assert len(calls) == 1
+    manager, args, both = calls[0]
+    assert args[0].shape[0] == 2 * B and both.weights.shape == (2 * B, cfg.num_skills)
+    params = {"params": variables["params"]["skill_manager"]}
+    for arm in range(2):
+        half = [x[arm * B:(arm + 1) * B] for x in args[:3]]
+        alone = manager.apply(params, *half, *args[3:])
+        np.testing.assert_allclose(alone.weights, aux["skill_weights"][arm], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(alone.tokens, both.tokens[arm * B:(arm + 1) * B], rtol=0,
+                                   atol=1e-5)
+    per_arm = dataclasses.replace(cfg, shared_skill_manager=False)
+    calls, _ = _skill_manager_calls(lambda: jax.eval_shape(
+        lambda o, b: ab.AnyBimanual(per_arm).init(_key(0), o, skill_bank=b), obs, bank))
+    assert [(m.name, a[0].shape[0]) for m, a, _ in calls] == [("right_skill_manager", B),
+                                                               ("left_skill_manager", B)]
 
 
 def test_skill_bank_lives_in_constants(cfg, inputs, full):

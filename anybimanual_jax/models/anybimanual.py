@@ -364,17 +364,23 @@ class AnyBimanual(nn.Module):
             make = lambda name: skill_lib.SkillManager(
                 c.num_skills, c.skill_width, c.skill_depth, c.skill_heads, c.pool, c.weights,
                 c.compensation, c.skill_dropout, pc.mask_lang_padding, pc.dtype, name=name)
-            managers = ([make("skill_manager")] * 2 if c.shared_skill_manager else
-                        [make(f"{arm}_skill_manager") for arm in ARM_NAMES])
-            outs, projected = [], []
+            if c.shared_skill_manager:
+                # Both arms through the one manager as a batch of 2B (every op of it is per sample):
+                # half the kernels of two calls, which at small batches is most of its time.
+                both = make("skill_manager")(
+                    jnp.concatenate(masked, axis=0), jnp.concatenate(instr, axis=0),
+                    jnp.concatenate([obs.lang_mask] * 2, axis=0), primitives, primitive_mask,
+                    deterministic)
+                outs = [jax.tree_util.tree_map(lambda x: x[:b], both),
+                        jax.tree_util.tree_map(lambda x: x[b:], both)]
+            else:
+                outs = [make(f"{arm}_skill_manager")(masked[i], instr[i], obs.lang_mask, primitives,
+                                                     primitive_mask, deterministic)
+                        for i, arm in enumerate(ARM_NAMES)]
+            projected = [embed[i](o.tokens) for i, o in enumerate(outs)]
             for i in range(2):
-                o = managers[i](masked[i], instr[i], obs.lang_mask, primitives, primitive_mask,
-                                deterministic)
-                s = embed[i](o.tokens)
-                outs.append(o)
-                projected.append(s)
-                lang_parts[i].insert(0, s)
-                lang_masks[i].insert(0, o.mask)
+                lang_parts[i].insert(0, projected[i])
+                lang_masks[i].insert(0, outs[i].mask)
             if c.skill_loss == "paper":
                 loss, terms = skill_lib.paper_skill_loss(outs[0], outs[1], c.lambda_eps)
             else:
