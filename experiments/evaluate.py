@@ -512,11 +512,12 @@ def bind(compiled: CompiledRollouts, config, params, lang: dict, tasks, batch: i
 TASKS_DIR = "tasks"   # per-task results of an evaluation in progress, removed when it completes
 
 
-def eval_settings(step: int, episodes: int, batch: int, max_steps: Optional[int], size,
-                  videos: int) -> dict:
+def eval_settings(run: str, step: int, episodes: int, batch: int, max_steps: Optional[int],
+                  size, videos: int) -> dict:
     """What an evaluation's per-task results depend on, as JSON values: a task finished by an
-    interrupted evaluation is reused only under the same settings."""
-    return {"step": int(step), "episodes": int(episodes), "batch": int(batch),
+    interrupted evaluation is reused only under the same settings (the same run and step too, since
+    --out may name any folder)."""
+    return {"run": os.path.abspath(run), "step": int(step), "episodes": int(episodes), "batch": int(batch),
             "max_steps": None if max_steps is None else int(max_steps),
             "image_size": [int(x) for x in size], "videos": int(videos),
             "seed_offset": int(evaluation.EVAL_SEED_OFFSET)}
@@ -577,7 +578,7 @@ def main(argv=None, compiled: Optional[CompiledRollouts] = None) -> dict:
                          "date": datetime.datetime.now().isoformat(timespec="seconds"),
                          "seconds": {}, "files": {}}
     k = min(args.videos, batch)
-    settings = eval_settings(step, args.episodes, batch, args.max_steps, size, k)
+    settings = eval_settings(args.run, step, args.episodes, batch, args.max_steps, size, k)
     done = finished_tasks(out_dir, settings)
     todo = [t for t in tasks if t not in done]
     if done:

@@ -217,8 +217,8 @@ def compile_ahead(args, entry: dict, variant: str, extra: dict, data: str, tasks
     config = config.replace(data=dataclasses.replace(config.data, tasks=tuple(tasks)))
     size = evaluate.image_size(data, tasks, args.image_size)
     if total is not None:   # an evaluation cut short: the tasks it finished are not run again
-        settings = evaluate.eval_settings(total, args.episodes, batch, args.max_steps, size,
-                                          min(args.videos, batch))
+        settings = evaluate.eval_settings(entry["dir"], total, args.episodes, batch,
+                                          args.max_steps, size, min(args.videos, batch))
         done = evaluate.finished_tasks(sweep_lib.eval_dir(entry["dir"], total), settings)
         tasks = [t for t in tasks if t not in done]
         if not tasks:

@@ -127,6 +127,7 @@ def test_evaluation_cut_short_resumes_after_its_last_finished_task(tiny_run, tin
     f.write('{"task": ')
   assert list(evaluate.finished_tasks(out, saved["settings"])) == [TASK]
   assert evaluate.finished_tasks(out, {**saved["settings"], "step": 2}) == {}
+  assert saved["settings"]["run"] == os.path.abspath(run)   # --out may name any folder
 
   def not_again(*args, **kwargs):
     raise AssertionError("a finished task was run again")

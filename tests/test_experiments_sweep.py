@@ -143,7 +143,7 @@ def test_reproduce_compiles_ahead_only_the_tasks_left_to_evaluate(tmp_path, monk
   compiled = []
   monkeypatch.setattr(evaluate, "compile_rollouts",
                       lambda config, tasks, *a: compiled.append(list(tasks)) or "rollouts")
-  settings = evaluate.eval_settings(4, 2, 2, 2, (16, 16), 0)
+  settings = evaluate.eval_settings(entry["dir"], 4, 2, 2, 2, (16, 16), 0)
   out_dir = reproduce.sweep_lib.eval_dir(entry["dir"], 4)
   evaluate.save_task(out_dir, "press_buttons", settings, [], 1.0, None)
   tasks = ["handover_easy", "press_buttons"]
