@@ -517,8 +517,8 @@ def eval_settings(run: str, step: int, episodes: int, batch: int, max_steps: Opt
     """What an evaluation's per-task results depend on, as JSON values: a task finished by an
     interrupted evaluation is reused only under the same settings (the same run and step too, since
     --out may name any folder)."""
-    return {"run": os.path.abspath(run), "step": int(step), "episodes": int(episodes), "batch": int(batch),
-            "max_steps": None if max_steps is None else int(max_steps),
+    return {"run": os.path.abspath(run), "step": int(step), "episodes": int(episodes),
+            "batch": int(batch), "max_steps": None if max_steps is None else int(max_steps),
             "image_size": [int(x) for x in size], "videos": int(videos),
             "seed_offset": int(evaluation.EVAL_SEED_OFFSET)}
 
