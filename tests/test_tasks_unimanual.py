@@ -993,7 +993,9 @@ def _other_variation_done(env, state, other):
 # Experts known to fail on some placements (their 32-seed bars are benchmarks/task_success's to measure).
 WEAK_EXPERTS = {
     # 2026-12-23, this 2-core CPU, XLA's optimisations on: the 3-mug episode of the batch (seed 0,
-    # variations 0 and 2) failed; its 32-seed bar has not been measured yet (issue 10).
+    # variations 0 and 2) failed. Its 32-seed bar is met (2026-12-24, CPU, batch 32: min 97% / mean
+    # 99%, benchmarks/RESULTS.md), where every 3-mug seed succeeded, seed 0 included: the outcome of
+    # a marginal placement changes with the batch (other floating-point sums).
     "place_cups": "the place_cups expert fails on some 3-mug placements"}
 
 
