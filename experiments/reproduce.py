@@ -44,6 +44,7 @@ import argparse
 import concurrent.futures
 import csv
 import dataclasses
+import functools
 import importlib.util
 import io
 import json
@@ -231,21 +232,30 @@ def compile_ahead(args, entry: dict, variant: str, extra: dict, data: str, tasks
 
 
 def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, tasks,
-                     init_from: Optional[str], ahead=None) -> dict:
+                     init_from: Optional[str], start_ahead=None) -> dict:
     """Trains (unless finished) and evaluates (unless done) one row x demos -> its results rows.
-    `ahead`: a future of `compile_ahead`, used for the evaluation if it compiled for the run's
-    config (else the evaluation compiles its own)."""
+    `start_ahead`: called once the row's update has compiled -> a future of `compile_ahead`, used
+    for the evaluation if it compiled for the run's config (else the evaluation compiles its own).
+    Not before: the rollouts' tracing threads hold the GIL, and beside 12 of them loading the
+    buffer took 73 s instead of 2 and the update had not compiled after 370 s (H100, 2026-12-24)."""
     from anybimanual_jax.training import train as train_lib
     from experiments import evaluate
     from experiments import train as train_cli
     run = entry["dir"]
+    ahead = []
+
+    def on_compiled():
+        if start_ahead is not None:
+            ahead.append(start_ahead())
+
     step, total = sweep_lib.trained_step(run)
     if step is None or step < total:
         argv = ["--config", _config_spec(entry, variant), "--data", data,
                 "--tasks", ",".join(tasks), "--lang", os.path.join(args.out, "lang"), "--out", run]
         if init_from:
             argv += ["--init-from", init_from]
-        train_cli.main(argv + [f"--config.{k}={v}" for k, v in _train_overrides(entry, extra).items()])
+        train_cli.main(argv + [f"--config.{k}={v}" for k, v in _train_overrides(entry, extra).items()],
+                       on_compiled)
         step, total = sweep_lib.trained_step(run)
     if not sweep_lib.evaluated(run, step, args.episodes):
         argv = ["--run", run, "--episodes", str(args.episodes), "--batch", str(args.batch),
@@ -255,9 +265,9 @@ def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, ta
         if args.max_steps:
             argv += ["--max-steps", str(args.max_steps)]
         compiled = None
-        if ahead is not None:
+        if ahead and ahead[0] is not None:
             try:
-                compiled = ahead.result()
+                compiled = ahead[0].result()
             except Exception as err:   # an optimisation only: the evaluation compiles its own
                 print(f"  compiling ahead failed ({type(err).__name__}: {err}); compiling now")
             stored = train_lib.read_config(run)
@@ -425,19 +435,16 @@ def main(argv=None) -> dict:
     if todo:
         stage_demos(data, tasks, max(e["demos"] for e in todo), args.image_size, "bimanual",
                     args.demo_batch)
-    # Each row's evaluation rollouts compile in a thread while the row (pretrains and) trains:
-    # compiling them takes minutes per round of tasks, as long as a short training run.
+    # Each row's evaluation rollouts compile in a thread while the row trains (once its update has
+    # compiled): compiling them takes minutes per round of tasks, as long as a short training run.
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-    aheads = {}
 
     def start_ahead(e):
-        if args.compile_workers > 1 and id(e) not in aheads:
-            init_from = os.path.join(args.out, "pretrain") if e["row"].pretrained else None
-            aheads[id(e)] = pool.submit(compile_ahead, args, e, args.variant, extra, data, tasks,
-                                        init_from)
+        if args.compile_workers <= 1:
+            return None
+        init_from = os.path.join(args.out, "pretrain") if e["row"].pretrained else None
+        return pool.submit(compile_ahead, args, e, args.variant, extra, data, tasks, init_from)
 
-    if todo:
-        start_ahead(todo[0])
     pretrained = None
     if any(e["row"].pretrained for e in todo):
         try:
@@ -450,10 +457,9 @@ def main(argv=None) -> dict:
     for e in todo:
         print(f"== {e['row'].label}, {e['demos']} demos -> {e['dir']}", flush=True)
         try:
-            start_ahead(e)
             e["result"] = stage_train_eval(args, e, args.variant, extra, data, tasks,
                                            pretrained if e["row"].pretrained else None,
-                                           aheads.pop(id(e), None))
+                                           functools.partial(start_ahead, e))
             e["status"] = "done"
         except (ValueError, FileNotFoundError, FloatingPointError) as err:
             e["status"] = f"failed: {type(err).__name__}: {err}"

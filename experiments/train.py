@@ -175,24 +175,25 @@ def load_buffer(config, data_dir: str, tasks, lang_dir: str, encoder: str):
     return buffer
 
 
-def run(config, args):
-    """Selects the tasks, builds the buffer, trains (and evaluates with --eval) -> TrainResult."""
+def run(config, args, on_compiled=None):
+    """Selects the tasks, builds the buffer, trains (and evaluates with --eval) -> TrainResult.
+    `on_compiled`: passed to `training.train.train` (called once the update has compiled)."""
     tasks = select_tasks(args.tasks, config.data.tasks, args.data)
     config = config.replace(data=dataclasses.replace(config.data, tasks=tuple(tasks)))
     if config.init_from and train_lib.latest_step(args.out) is None:
         train_lib.check_init_source(config, config.init_from)      # fail before loading any data
     buffer = load_buffer(config, args.data, tasks, args.lang, args.encoder)
-    result = train_lib.train(config, buffer, args.out)
+    result = train_lib.train(config, buffer, args.out, on_compiled=on_compiled)
     if args.eval:
         metrics = train_lib.evaluate(config, result.state.params, buffer)
         print("training-keyframe accuracies: " + json.dumps({k: round(v, 4) for k, v in metrics.items()}))
     return result
 
 
-def main(argv=None):
+def main(argv=None, on_compiled=None):
     args, overrides = parse_args(argv)
     config = make_config(args.config, overrides, args.init_from, args.freeze_backbone)
-    return run(config, args)
+    return run(config, args, on_compiled)
 
 
 if __name__ == "__main__":

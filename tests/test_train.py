@@ -211,7 +211,10 @@ def test_kind_trains_and_resumes(kind, overrides, arms, demo_buffer, tmp_path):
         "train.num_steps=20", "train.checkpoint_every=10", "train.keep_checkpoints=1"])
     assert config.augment.enabled                      # these runs exercise augmentation in the step
     out = str(tmp_path / kind)
-    first = train_lib.train(config, demo_buffer, out, log_fn=None)
+    metrics_then = []    # on_compiled: once, after the first call, before any record is written
+    first = train_lib.train(config, demo_buffer, out, log_fn=None, on_compiled=lambda: metrics_then.append(
+        os.path.exists(os.path.join(out, train_lib.METRICS_FILE))))
+    assert metrics_then == [False]
     assert [r["step"] for r in first.records] == [10, 20]
     assert os.listdir(os.path.join(out, train_lib.CHECKPOINT_DIR)) == ["20"]     # keep_checkpoints=1
     rec = first.records[-1]
@@ -221,6 +224,9 @@ def test_kind_trains_and_resumes(kind, overrides, arms, demo_buffer, tmp_path):
     longer = config.replace(train=dataclasses.replace(config.train, num_steps=30))
     second = train_lib.train(longer, demo_buffer, out, log_fn=None)   # resumes; no second trace
     assert second.start_step == 20 and int(second.state.step) == 30
+    calls = []                                           # nothing left to train: called on return
+    train_lib.train(longer, demo_buffer, out, log_fn=None, on_compiled=lambda: calls.append(1))
+    assert calls == [1]
     _, params = train_lib.load_checkpoint(out)
     _assert_trees_equal(params, second.state.params)
 

@@ -1083,7 +1083,8 @@ def _window_means(window: list[dict]) -> dict:
 
 
 def train(config: ExperimentConfig, buffer: DemoBuffer, out_dir: str, *, resume: bool = True,
-          init_params=None, log_fn: Optional[Callable[[str], None]] = print) -> TrainResult:
+          init_params=None, log_fn: Optional[Callable[[str], None]] = print,
+          on_compiled: Optional[Callable[[], None]] = None) -> TrainResult:
     """Trains `config.kind` on the demo buffer; checkpoints, metrics and the config go to `out_dir`.
 
     Args:
@@ -1101,6 +1102,9 @@ def train(config: ExperimentConfig, buffer: DemoBuffer, out_dir: str, *, resume:
         them, a config with `init_from` starts from that unimanual PerAct run, transferred
         (`transferred_params`; the copied / expanded / new parameters listed in `transfer.json`).
       log_fn: receives one line per metrics record (None: silent).
+      on_compiled: called once, when the first jitted call has returned (the update is compiled) or,
+        with no steps left to train, before returning: e.g. to start compiling other functions that
+        would otherwise compete with the update's tracing for the host.
 
     Returns:
       `TrainResult(state, records, start_step)`.
@@ -1152,9 +1156,12 @@ def train(config: ExperimentConfig, buffer: DemoBuffer, out_dir: str, *, resume:
         while step < t.num_steps:
             state, metrics = update(state, buffer)
             metrics = jax.device_get(metrics)
-            if step == start and log_fn is not None:
-                log_fn(f"first call (compile + {t.updates_per_call} updates): "
-                       f"{time.perf_counter() - t0:.1f} s")
+            if step == start:
+                if log_fn is not None:
+                    log_fn(f"first call (compile + {t.updates_per_call} updates): "
+                           f"{time.perf_counter() - t0:.1f} s")
+                if on_compiled is not None:
+                    on_compiled()
             for i in range(t.updates_per_call):
                 m = {k: float(v[i]) for k, v in metrics.items()}
                 bad = first_non_finite(m)
@@ -1176,6 +1183,8 @@ def train(config: ExperimentConfig, buffer: DemoBuffer, out_dir: str, *, resume:
             if step % t.checkpoint_every == 0 or step == t.num_steps:
                 manager.save(step, args=ocp.args.StandardSave(state))
         manager.wait_until_finished()
+    if start >= t.num_steps and on_compiled is not None:
+        on_compiled()
     return TrainResult(state, records, start)
 
 
