@@ -3,8 +3,9 @@
 #
 #   bash benchmarks/gpu_suite.sh OUT_DIR STAGE [SECONDS] [TASKS]
 #
-# STAGE train:   train_speed at batch 4 in bf16, AnyBimanual-paper then its PerAct2-paper baseline
-#                (issue 6's overhead; AnyBimanual's paper compile alone takes > 3 minutes on an H100);
+# STAGE train:   train_speed at batch 4 in bf16, PerAct2-paper and AnyBimanual-paper in one run, compiled
+#                together and timed one after the other (issue 6's overhead; the two compiles take
+#                2-3 minutes each on an H100 or H200);
 #       train_official: the same with AnyBimanual's '+official' switches (a PerAct2-style backbone, as
 #                the official code whose 5% overhead issue 6 quotes);
 #       train_fp32: the same in fp32;
@@ -35,21 +36,16 @@ run() {  # run NAME ARGS...: python -m ARGS, bounded by the time left, output to
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 case $stage in
-  train)  # AnyBimanual against its PerAct2 baseline, measured in the same call
-    for kind in anybimanual peract2; do
-      run "train_${kind}_b4_bf16" benchmarks.train_speed --kind "$kind" --variant paper --batch 4 \
-        --precision bfloat16 --out "$out/train_${kind}_b4_bf16.json"
-    done ;;
+  train)  # AnyBimanual against its PerAct2 baseline, in one run: compiled together, timed in turn
+    run train_pair_b4_bf16 benchmarks.train_speed --kind peract2,anybimanual --variant paper \
+      --batch 4 --precision bfloat16 --compile-together --out "$out/train_pair_b4_bf16.json" ;;
   train_official)
-    run train_anybimanual_official_b4_bf16 benchmarks.train_speed --kind anybimanual \
-      --variant paper+official --batch 4 --precision bfloat16 --out "$out/train_anybimanual_official_b4_bf16.json"
-    run train_peract2_b4_bf16 benchmarks.train_speed --kind peract2 --variant paper --batch 4 \
-      --precision bfloat16 --out "$out/train_peract2_b4_bf16.json" ;;
+    run train_official_pair_b4_bf16 benchmarks.train_speed --kind peract2,anybimanual \
+      --variant paper,paper+official --batch 4 --precision bfloat16 --compile-together \
+      --out "$out/train_official_pair_b4_bf16.json" ;;
   train_fp32)
-    for kind in anybimanual peract2; do
-      run "train_${kind}_b4_fp32" benchmarks.train_speed --kind "$kind" --variant paper --batch 4 \
-        --precision float32 --out "$out/train_${kind}_b4_fp32.json"
-    done ;;
+    run train_pair_b4_fp32 benchmarks.train_speed --kind peract2,anybimanual --variant paper \
+      --batch 4 --precision float32 --compile-together --out "$out/train_pair_b4_fp32.json" ;;
   train_b16)
     run train_peract2_b16 benchmarks.train_speed --kind peract2 --variant paper --batch 16 \
       --precision bfloat16,float32 --out "$out/train_peract2_b16.json" ;;

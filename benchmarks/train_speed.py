@@ -6,8 +6,17 @@ precision.
     python -m benchmarks.train_speed --variant tiny --steps 20  # the CPU fallback (the default off GPU)
     python -m benchmarks.train_speed --kind peract --batch 4 --precision bfloat16 --out results.json
 
-Each (batch, precision) runs in its own subprocess, so peak memory (`device.memory_stats()`,
-'peak_bytes_in_use') is that configuration's alone and an out-of-memory batch is reported, not fatal.
+Each configuration (kind x variant x batch x precision) runs in its own subprocess, so peak memory
+(`device.memory_stats()`, 'peak_bytes_in_use') is that configuration's alone and an out-of-memory batch
+is reported, not fatal. `--kind` and `--variant` take comma-separated lists (one variant per kind, or one
+for all), so a model and its baseline are timed in the same run:
+
+    python -m benchmarks.train_speed --kind peract2,anybimanual --variant paper,paper+official \
+        --batch 4 --precision bfloat16 --compile-together
+
+`--compile-together` starts every configuration's subprocess at once (GPU memory allocated on demand,
+not preallocated) so their compiles overlap (minutes each for the paper models), then lets them run
+their timed steps one at a time in the order given, the others waiting idle.
 Reported per configuration: the median step time over `--steps` timed steps after `--warmup` steps
 (one update per jitted call, each call waited for), samples/s, peak device memory, the FLOPs of one
 step from XLA's cost analysis of the compiled update (`compiled.cost_analysis()['flops']`), the
@@ -24,6 +33,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from types import SimpleNamespace
 
@@ -31,8 +41,8 @@ import numpy as np
 
 from anybimanual_jax import fileio
 
-CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments",
-                          "configs")
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONFIG_DIR = os.path.join(REPO, "experiments", "configs")
 
 
 def synthetic_datasets(num_samples: int, image: int, seed: int = 0) -> dict:
@@ -73,8 +83,9 @@ def _flops(compiled) -> float:
 
 
 def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, warmup: int,
-            image: int, samples: int) -> dict:
-    """Compiles and times one configuration in this process -> a result dict."""
+            image: int, samples: int, before_timing=None) -> dict:
+    """Compiles and times one configuration in this process -> a result dict. `before_timing`:
+    called between the compile and the first step (e.g. to wait for the device to be free)."""
     import jax
     from anybimanual_jax.training import data as data_lib
     from anybimanual_jax.training import train as train_lib
@@ -97,6 +108,10 @@ def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, war
     compiled = fn.lower(state, buffer).compile()
     compile_s = time.perf_counter() - t0
     flops = _flops(compiled)
+    compiled_at = time.time()
+    if before_timing is not None:
+        before_timing()
+    timed_from = time.time()
     times = []
     for i in range(warmup + steps):
         t0 = time.perf_counter()
@@ -114,13 +129,23 @@ def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, war
                 step_s=step, step_s_min=min(times), step_s_max=max(times), steps_timed=len(times),
                 samples_per_s=batch / step, peak_bytes=peak, flops_per_step=flops,
                 achieved_flops=flops / step, compile_s=compile_s, final_loss=loss,
+                compiled_at=compiled_at, timed_from=timed_from, timed_to=time.time(),
                 params=int(sum(x.size for x in jax.tree_util.tree_leaves(state.params))))
+
+
+COMPILED = "COMPILED"   # a --wait worker's line once it has compiled; it then waits for one on stdin
+
+
+def _wait_for_turn() -> None:
+    print(COMPILED, flush=True)
+    sys.stdin.readline()
 
 
 def _worker(args) -> None:
     try:
         result = run_one(args.kind, args.variant, int(args.batch), args.precision, args.steps,
-                         args.warmup, args.image, args.samples)
+                         args.warmup, args.image, args.samples,
+                         _wait_for_turn if args.wait else None)
     except Exception as e:  # report OOM and friends as a result, not a crash of the sweep
         result = dict(kind=args.kind, variant=args.variant, batch=int(args.batch),
                       precision=args.precision, error=f"{type(e).__name__}: {str(e)[:500]}")
@@ -147,9 +172,12 @@ def _table(results, peak_tflops: float) -> str:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--kind", default="peract2", help="model kind: a config file of experiments/configs (peract, peract2, peract_lf, anybimanual)")
-    parser.add_argument("--variant", default=None,
-                        help="config variant (default: paper on GPU, tiny elsewhere)")
+    parser.add_argument("--kind", default="peract2", help="comma-separated model kinds: config files of "
+                        "experiments/configs (peract, peract2, peract_lf, anybimanual)")
+    parser.add_argument("--variant", default=None, help="comma-separated config variants, one per kind "
+                        "or one for all (default: paper on GPU, tiny elsewhere)")
+    parser.add_argument("--compile-together", action="store_true",
+                        help="compile every configuration at once, then time them one at a time")
     parser.add_argument("--batch", default="4,16", help="comma-separated global batch sizes")
     parser.add_argument("--precision", default="float32,bfloat16", help="comma-separated model.dtype values")
     parser.add_argument("--steps", type=int, default=20, help="timed steps (median reported)")
@@ -159,6 +187,7 @@ def main(argv=None) -> None:
     parser.add_argument("--peak-tflops", type=float, default=800.0, help="device peak for the fraction")
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--wait", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--table", default=None, help="only print the table of a results JSON file")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.warmup < 0:
@@ -170,31 +199,84 @@ def main(argv=None) -> None:
     import jax
     if args.variant is None:
         args.variant = "paper" if jax.default_backend() == "gpu" else "tiny"
-    if args.image is None:
-        args.image = 16 if args.variant == "tiny" else 128
     if args.worker:
+        if args.image is None:
+            args.image = 16 if args.variant == "tiny" else 128
         return _worker(args)
-
-    results = []
+    kinds, variants = args.kind.split(","), args.variant.split(",")
+    if len(variants) not in (1, len(kinds)):
+        parser.error(f"--variant: give one variant or one per kind ({len(kinds)}), got {len(variants)}")
+    variants = variants * len(kinds) if len(variants) == 1 else variants
+    if args.image is None:
+        args.image = 16 if all(v == "tiny" for v in variants) else 128
+    configs = [(k, v, int(b), p) for k, v in zip(kinds, variants)
+               for b in args.batch.split(",") for p in args.precision.split(",")]
     print(f"{args.kind}/{args.variant} on {jax.devices()[0].device_kind} x {jax.device_count()} "
-          f"({jax.default_backend()}), images 6 x {args.image}^2, {args.steps} timed steps")
-    for batch in [int(b) for b in args.batch.split(",")]:
-        for precision in args.precision.split(","):
-            cmd = [sys.executable, "-m", "benchmarks.train_speed", "--worker", "--kind", args.kind,
-                   "--variant", args.variant, "--batch", str(batch), "--precision", precision,
-                   "--steps", str(args.steps), "--warmup", str(args.warmup), "--image", str(args.image),
-                   "--samples", str(args.samples)]
-            proc = subprocess.run(cmd, capture_output=True, text=True,
-                                  cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-            found = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-            result = json.loads(found[-1][7:]) if found else dict(
-                kind=args.kind, variant=args.variant, batch=batch, precision=precision,
-                error=f"worker exited {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}")
-            results.append(result)
-            print(json.dumps(result), flush=True)
-            if args.out:  # after every configuration: a sweep cut short keeps what it measured
-                fileio.atomic_write_text(args.out, json.dumps(results, indent=1))
+          f"({jax.default_backend()}), images 6 x {args.image}^2, {args.steps} timed steps"
+          + (", compiled together" if args.compile_together else ""))
+    results = []
+
+    def record(result):
+        results.append(result)
+        print(json.dumps(result), flush=True)
+        if args.out:  # after every configuration: a sweep cut short keeps what it measured
+            fileio.atomic_write_text(args.out, json.dumps(results, indent=1))
+
+    runs = _run_together if args.compile_together else _run_one_by_one
+    runs(configs, args, record)
     print(_table(results, args.peak_tflops))
+
+
+def _worker_command(config, args) -> list:
+    kind, variant, batch, precision = config
+    return [sys.executable, "-m", "benchmarks.train_speed", "--worker", "--kind", kind,
+            "--variant", variant, "--batch", str(batch), "--precision", precision,
+            "--steps", str(args.steps), "--warmup", str(args.warmup), "--image", str(args.image),
+            "--samples", str(args.samples)]
+
+
+def _parse_result(config, stdout: str, returncode, stderr_tail: str) -> dict:
+    kind, variant, batch, precision = config
+    found = [l for l in stdout.splitlines() if l.startswith("RESULT ")]
+    return json.loads(found[-1][7:]) if found else dict(
+        kind=kind, variant=variant, batch=batch, precision=precision,
+        error=f"worker exited {returncode}: {stderr_tail}")
+
+
+def _run_one_by_one(configs, args, record) -> None:
+    for config in configs:
+        proc = subprocess.run(_worker_command(config, args), capture_output=True, text=True, cwd=REPO)
+        record(_parse_result(config, proc.stdout, proc.returncode, proc.stderr.strip().splitlines()[-1:]))
+
+
+def _run_together(configs, args, record) -> None:
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}   # the workers share the device
+    with tempfile.TemporaryDirectory() as tmp:
+        procs = []
+        for i, config in enumerate(configs):
+            stderr = open(os.path.join(tmp, f"stderr{i}"), "w+")
+            procs.append((config, stderr, subprocess.Popen(
+                _worker_command(config, args) + ["--wait"], cwd=REPO, env=env, text=True,
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr)))
+        before = []     # each worker's output up to COMPILED (all of it when it failed before)
+        for _, _, proc in procs:       # every compile done (or the worker gone) before any timing
+            lines = []
+            for line in proc.stdout:
+                if line.strip() == COMPILED:
+                    break
+                lines.append(line)
+            before.append("".join(lines))
+        for (config, stderr, proc), head in zip(procs, before):
+            try:
+                proc.stdin.write("go\n")
+                proc.stdin.flush()
+            except BrokenPipeError:    # it has exited (its RESULT says why)
+                pass
+            stdout, _ = proc.communicate()
+            stdout = head + stdout
+            stderr.seek(0)
+            record(_parse_result(config, stdout, proc.returncode, stderr.read().strip().splitlines()[-1:]))
+            stderr.close()
 
 
 if __name__ == "__main__":
