@@ -17,7 +17,8 @@ beside the paper's numbers.
   --demos    demo counts per task (Table 1 default 20,100; Table 2 100; tiny 2).
   --episodes, --batch, --max-steps, --videos, --compile-workers  evaluation settings (experiments.evaluate).
              With --compile-workers > 1, each row's evaluation rollouts compile in a background
-             thread (that many tasks at a time) while the row pretrains and trains.
+             thread (that many tasks at a time) while the row trains, from when its update has
+             compiled (their tracing holds the GIL: beside it, loading and tracing starve).
   --set KEY=VALUE  overrides for every training run (repeatable), e.g. train.num_steps=2000.
   --dry-run  print the plan (rows, runs, what is done) and exit.
   --table-only  write the table from the evaluations already under --out (each run's latest step
