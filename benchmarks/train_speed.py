@@ -16,7 +16,9 @@ for all), so a model and its baseline are timed in the same run:
 
 `--compile-together` starts every configuration's subprocess at once (GPU memory allocated on demand,
 not preallocated) so their compiles overlap (minutes each for the paper models), then lets them run
-their timed steps one at a time in the order given, the others waiting idle.
+their timed steps one at a time in the order given, the others waiting idle. On a GPU, XLA's autotuning
+(kernel timings taken while compiling) then runs beside the other compiles, which may steer it to other
+kernels than a compile alone would: a same-run pair, not a replacement for the one-by-one figures.
 Reported per configuration: the median step time over `--steps` timed steps after `--warmup` steps
 (one update per jitted call, each call waited for), samples/s, peak device memory, the FLOPs of one
 step from XLA's cost analysis of the compiled update (`compiled.cost_analysis()['flops']`), the
