@@ -201,16 +201,14 @@ def main(argv=None) -> None:
     import jax
     if args.variant is None:
         args.variant = "paper" if jax.default_backend() == "gpu" else "tiny"
-    if args.worker:
-        if args.image is None:
-            args.image = 16 if args.variant == "tiny" else 128
-        return _worker(args)
     kinds, variants = args.kind.split(","), args.variant.split(",")
     if len(variants) not in (1, len(kinds)):
         parser.error(f"--variant: give one variant or one per kind ({len(kinds)}), got {len(variants)}")
     variants = variants * len(kinds) if len(variants) == 1 else variants
     if args.image is None:
         args.image = 16 if all(v == "tiny" for v in variants) else 128
+    if args.worker:
+        return _worker(args)
     configs = [(k, v, int(b), p) for k, v in zip(kinds, variants)
                for b in args.batch.split(",") for p in args.precision.split(",")]
     print(f"{args.kind}/{args.variant} on {jax.devices()[0].device_kind} x {jax.device_count()} "
@@ -237,18 +235,19 @@ def _worker_command(config, args) -> list:
             "--samples", str(args.samples)]
 
 
-def _parse_result(config, stdout: str, returncode, stderr_tail: str) -> dict:
+def _parse_result(config, stdout: str, returncode, stderr: str) -> dict:
+    """The worker's RESULT line, or an error record with the last line of its stderr."""
     kind, variant, batch, precision = config
     found = [l for l in stdout.splitlines() if l.startswith("RESULT ")]
     return json.loads(found[-1][7:]) if found else dict(
         kind=kind, variant=variant, batch=batch, precision=precision,
-        error=f"worker exited {returncode}: {stderr_tail}")
+        error=f"worker exited {returncode}: {stderr.strip().splitlines()[-1:]}")
 
 
 def _run_one_by_one(configs, args, record) -> None:
     for config in configs:
         proc = subprocess.run(_worker_command(config, args), capture_output=True, text=True, cwd=REPO)
-        record(_parse_result(config, proc.stdout, proc.returncode, proc.stderr.strip().splitlines()[-1:]))
+        record(_parse_result(config, proc.stdout, proc.returncode, proc.stderr))
 
 
 def _run_together(configs, args, record) -> None:
@@ -277,7 +276,7 @@ def _run_together(configs, args, record) -> None:
             stdout, _ = proc.communicate()
             stdout = head + stdout
             stderr.seek(0)
-            record(_parse_result(config, stdout, proc.returncode, stderr.read().strip().splitlines()[-1:]))
+            record(_parse_result(config, stdout, proc.returncode, stderr.read()))
             stderr.close()
 
 

@@ -246,8 +246,7 @@ def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, ta
     ahead = []
 
     def on_compiled():
-        if start_ahead is not None:
-            ahead.append(start_ahead())
+        ahead.append(start_ahead())
 
     step, total = sweep_lib.trained_step(run)
     if step is None or step < total:
@@ -256,7 +255,7 @@ def stage_train_eval(args, entry: dict, variant: str, extra: dict, data: str, ta
         if init_from:
             argv += ["--init-from", init_from]
         train_cli.main(argv + [f"--config.{k}={v}" for k, v in _train_overrides(entry, extra).items()],
-                       on_compiled)
+                       on_compiled if start_ahead is not None else None)
         step, total = sweep_lib.trained_step(run)
     if not sweep_lib.evaluated(run, step, args.episodes):
         argv = ["--run", run, "--episodes", str(args.episodes), "--batch", str(args.batch),
