@@ -34,7 +34,9 @@ episodes.jsonl (task, seed, variation, steps, success per episode), eval_info.js
 tasks, settings, device, seconds per task), videos/<task>_seed<S>.gif, figures/<task>_heatmap.png,
 introspection/<task>.npz (see `record_task`). While it runs, each finished task's episodes are in
 tasks/<task>.json: an evaluation cut short (a crash, a device call's time limit) and run again with the
-same settings resumes after its last finished task; the folder is removed when results.json is written.
+same settings resumes after its last finished task. The folder stays when results.json is written, so
+the tasks can also be evaluated in groups (one `--tasks` group per device call, into the same --out):
+a later evaluation of more tasks reuses the finished ones and compiles only the rest.
 """
 from __future__ import annotations
 
@@ -43,7 +45,6 @@ import datetime
 import functools
 import json
 import os
-import shutil
 import sys
 import time
 from typing import NamedTuple, Optional
@@ -636,7 +637,6 @@ def main(argv=None, compiled: Optional[CompiledRollouts] = None) -> dict:
               f"{info['device']}, {info['date']}")
     rows = evaluation.write_results(out_dir, records, header=header)
     fileio.atomic_write_text(os.path.join(out_dir, INFO_FILE), json.dumps(info, indent=1) + "\n")
-    shutil.rmtree(os.path.join(out_dir, TASKS_DIR), ignore_errors=True)   # complete: results.json
     print(evaluation.markdown_table(rows))
     print(f"results in {out_dir}")
     return {"rows": rows, "records": records, "out": out_dir, "info": info}

@@ -130,12 +130,19 @@ def eval_dir(run_dir: str, step: int) -> str:
 
 
 def evaluated(run_dir: str, step: int, episodes: int) -> bool:
+    """Whether RUN/eval/step_N holds results of `episodes` episodes on every task the run trained on
+    (an evaluation of a `--tasks` group, e.g. one device call's share, is not the run's evaluation)."""
     info = os.path.join(eval_dir(run_dir, step), "eval_info.json")
     results = os.path.join(eval_dir(run_dir, step), "results.json")
     if not (os.path.isfile(info) and os.path.isfile(results)):
         return False
+    from anybimanual_jax.training import train as train_lib
     with open(info) as f:
-        return json.load(f).get("episodes") == episodes
+        saved = json.load(f)
+    # (results gathered from elsewhere may come without the run's config)
+    has_config = os.path.isfile(os.path.join(run_dir, train_lib.CONFIG_FILE))
+    trained_on = train_lib.read_config(run_dir).data.tasks if has_config else ()
+    return saved.get("episodes") == episodes and set(trained_on) <= set(saved.get("tasks", ()))
 
 
 def state(spec: RunSpec, episodes: int) -> str:

@@ -97,7 +97,8 @@ def _no_compile(monkeypatch):
 def test_evaluation_cut_short_resumes_after_its_last_finished_task(tiny_run, tiny_demo_root,
                                                                    tmp_path, monkeypatch):
   """Each task's episodes are saved as it ends (OUT/tasks/<task>.json); a rerun with the same settings
-  reuses them without building or running the task again, and a complete evaluation removes them."""
+  reuses them without building or running the task again, and a complete evaluation keeps them (an
+  evaluation of more tasks into the same folder reuses them)."""
   run, lang = tiny_run
   out = str(tmp_path / "eval")
   argv = ["--run", run, "--episodes", "2", "--batch", "2", "--max-steps", "2",
@@ -139,7 +140,7 @@ def test_evaluation_cut_short_resumes_after_its_last_finished_task(tiny_run, tin
   with open(os.path.join(out, evaluate.RESULTS_FILE)) as f:
     rows = {r["name"]: r for r in json.load(f)}
   assert rows[TASK]["episodes"] == 2
-  assert not os.path.exists(tasks_dir)
+  assert list(evaluate.finished_tasks(out, saved["settings"])) == [TASK]
 
 
 def test_evaluate_missing_or_incomplete_checkpoint(tiny_run, tmp_path, monkeypatch):

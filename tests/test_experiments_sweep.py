@@ -59,6 +59,25 @@ def test_sweep_single_sweep_convention(tmp_path):
   assert sweep.load_sweeps(f"{cfg}:tiny") == {"default": [{"optim.learning_rate": "1e-3"}]}
 
 
+def test_evaluated_needs_every_task_the_run_trained_on(tmp_path):
+  """An evaluation of a --tasks group (one device call's share) is not the run's evaluation."""
+  import dataclasses
+  from anybimanual_jax.training import train as train_lib
+  from experiments.configs import common
+  config = common.load_config(os.path.join(reproduce.CONFIG_DIR, "peract2.py:tiny"))
+  config = dataclasses.replace(config, data=dataclasses.replace(
+      config.data, tasks=("handover_easy", "lift_ball")))
+  run = str(tmp_path / "run")
+  train_lib.save_config(config, run)
+  ev = tmp_path / "run" / "eval" / "step_4"
+  ev.mkdir(parents=True)
+  (ev / "results.json").write_text("[]")
+  for tasks, episodes, want in ((["lift_ball"], 2, False), (["handover_easy", "lift_ball"], 3, False),
+                                (["handover_easy", "lift_ball", "push_box"], 2, True)):
+    (ev / "eval_info.json").write_text(json.dumps({"episodes": episodes, "tasks": tasks}))
+    assert sweep.evaluated(run, 4, 2) is want, (tasks, episodes)
+
+
 def test_sweep_tables_from_results(tmp_path, monkeypatch):
   """collect() reads each run's evaluation and averages seeds per grid point."""
   specs = sweep.make_plan([{"optim.learning_rate": "1e-3"}], [0, 1], str(tmp_path))
