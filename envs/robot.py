@@ -39,23 +39,27 @@ NUM_JOINTS = 7
 
 ARMS = ("right", "left")  # arm axis order used everywhere: index 0 = right, 1 = left
 
-# Collision classes (contype bit, conaffinity mask). Symmetric: a class collides with the classes in
-# its mask. Arms never collide with themselves; the grippers touch the table and objects; hands, wrists
-# and forearms touch objects and the other arm. MJX evaluates every allowed pair at every substep, so the
-# masks are kept as tight as the tasks allow.
-TABLE, OBJECT, GRIPPER_R, GRIPPER_L, FLOOR, BODY_R, BODY_L = 1, 2, 4, 8, 16, 32, 64
+# Collision classes (contype bits, conaffinity mask). Symmetric: a class collides with the classes in
+# its mask. Arms never collide with themselves; the grippers touch the table, furniture and objects;
+# hands, wrists and forearms touch objects, the table top and the other arm. `TABLE` is the bit of every
+# table-like fixture (the table and tasks' furniture: what objects and grippers rest on or push against);
+# `TABLE_TOP` is the table's own, which the arm links also touch (not furniture's: a task whose arm
+# links must also touch its furniture says so in its own masks, as take_out_tray's oven). MJX evaluates
+# every allowed pair at every substep, so the masks are kept as tight as the tasks allow.
+TABLE, OBJECT, GRIPPER_R, GRIPPER_L, FLOOR, BODY_R, BODY_L, TABLE_TOP = 1, 2, 4, 8, 16, 32, 64, 128
 COLLISION_CLASSES = {
     # name: (contype, conaffinity)
-    "table": (TABLE, OBJECT | GRIPPER_R | GRIPPER_L),
+    "table": (TABLE | TABLE_TOP, OBJECT | GRIPPER_R | GRIPPER_L | BODY_R | BODY_L),
+    "furniture": (TABLE, OBJECT | GRIPPER_R | GRIPPER_L),
     "floor": (FLOOR, OBJECT),
     "object": (OBJECT, TABLE | OBJECT | GRIPPER_R | GRIPPER_L | FLOOR | BODY_R | BODY_L),
     "visual": (0, 0),
     "right_finger": (GRIPPER_R, TABLE | OBJECT),
     "right_hand": (GRIPPER_R | BODY_R, TABLE | OBJECT | BODY_L),
-    "right_link": (BODY_R, OBJECT | BODY_L),
+    "right_link": (BODY_R, OBJECT | BODY_L | TABLE_TOP),
     "left_finger": (GRIPPER_L, TABLE | OBJECT),
     "left_hand": (GRIPPER_L | BODY_L, TABLE | OBJECT | BODY_R),
-    "left_link": (BODY_L, OBJECT | BODY_R),
+    "left_link": (BODY_L, OBJECT | BODY_R | TABLE_TOP),
 }
 
 

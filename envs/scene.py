@@ -7,7 +7,7 @@ Seen from the front camera (at +x, looking back at the table) the right arm is o
 
 A task contributes a worldbody fragment (`TaskAssets.worldbody`) that uses the default classes
 `object` (free or jointed bodies that collide with everything), `furniture` (static/articulated parts
-that collide like the table) and `visual` (no collision, e.g. target zones), and names the bodies that
+that collide like the table, except with the arm links: robot.COLLISION_CLASSES) and `visual` (no collision, e.g. target zones), and names the bodies that
 grippers may grasp. The scene adds, for every (arm, graspable body), a weld equality that starts
 inactive; the controller switches it on when a closing gripper holds that body.
 """
@@ -113,7 +113,7 @@ def scene_xml(task: TaskAssets, config: SceneConfig = SceneConfig()) -> str:
   <default>
     <geom friction="0.8 0.02 0.001" solref="0.01 1" solimp="0.9 0.95 0.001"/>
     <default class="object"><geom {c("object")} density="400"/></default>
-    <default class="furniture"><geom {c("table")}/></default>
+    <default class="furniture"><geom {c("furniture")}/></default>
     <default class="visual"><geom {c("visual")}/></default>
   </default>
   <asset>

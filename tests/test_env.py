@@ -267,3 +267,38 @@ def test_fk_matches_mujoco(empty_env):
                                           jnp.asarray(idx.base_rot[arm]))
       np.testing.assert_allclose(pos, d.site_xpos[idx.tcp_site[arm]], atol=1e-5)
       np.testing.assert_allclose(rot, d.site_xmat[idx.tcp_site[arm]].reshape(3, 3), atol=1e-5)
+
+
+def _collide(m, a, b) -> bool:
+  return bool((m.geom_contype[a] & m.geom_conaffinity[b]) or (m.geom_contype[b] & m.geom_conaffinity[a]))
+
+
+def _colliding_arm_geoms(m, arm):
+  return [g for g in range(m.ngeom) if m.geom(g).name.startswith(f"{arm}_")
+          and (m.geom_contype[g] or m.geom_conaffinity[g])]
+
+
+def test_collision_classes_arms_touch_the_table_each_other_and_objects_not_themselves():
+  """Issue 2's contacts (robot.COLLISION_CLASSES): each arm's forearm and wrist links, hand and fingers
+  collide with the table; no two geoms of one arm collide; the links and hands of the two arms collide
+  with each other; furniture (put_in_fridge's carcass and door) touches the grippers, not the links."""
+  for name in ("empty", "put_in_fridge"):
+    m = envs.load(name, render=False).mj_model
+    table = m.geom("table").id
+    furniture = [g for g in range(m.ngeom) if m.geom(g).name.startswith("fridge_")]
+    assert (name == "empty") == (not furniture)
+    arms = {arm: _colliding_arm_geoms(m, arm) for arm in robot.ARMS}
+    for arm, geoms in arms.items():
+      names = sorted(m.geom(g).name for g in geoms)
+      want = {f"{arm}_link{j}_geom" for j in (5, 6, 7)} | {f"{arm}_hand_geom"}
+      assert want <= set(names), names
+      assert len([n for n in names if "finger" in n]) == 2, names
+      for g in geoms:
+        assert _collide(m, g, table), f"{m.geom(g).name} has no contact with the table"
+      assert not any(_collide(m, a, b) for a in geoms for b in geoms if a < b), f"{arm} self-collides"
+      for g in furniture:
+        for a in geoms:
+          is_link = "link" in m.geom(a).name
+          assert _collide(m, a, g) != is_link, (m.geom(a).name, m.geom(g).name)
+    bodies = lambda arm: [g for g in arms[arm] if "finger" not in m.geom(g).name]
+    assert all(_collide(m, a, b) for a in bodies("right") for b in bodies("left"))

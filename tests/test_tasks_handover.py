@@ -183,25 +183,25 @@ def check_plausible(env, trace, final_qvel, tol=PENETRATION_TOL):
   assert speed.max() < 20.0, f"something moves at {speed.max():.1f} (m|rad)/s at the end"
 
 
-def arm_table_overlap(env, trace, colliding: bool):
-  """Deepest overlap of the table with the arm geoms that do (or do not) have contacts with it."""
+def arm_table_overlap(env, trace):
+  """Deepest overlap of the table with the arm geoms (all that collide have contacts with it:
+  tests/test_env.py's collision-class test)."""
   m = env.mj_model
   table = m.geom("table").id
-  geoms = [g for g in _arm_geoms(m, "right") + _arm_geoms(m, "left") if _collide(m, g, table) == colliding]
-  return _deepest(m, trace, [(g, table) for g in geoms])
+  return _deepest(m, trace, [(g, table) for g in _arm_geoms(m, "right") + _arm_geoms(m, "left")])
 
 
 def check_arms_apart(env, trace, tol=PENETRATION_TOL):
   """The geoms by which the arms collide with each other (hand, wrist and forearm of each; the fingers
-  only touch the table and objects, see robot.COLLISION_CLASSES) never overlap by more than
-  ARM_OVERLAP_TOL, and the hands and fingers stay out of the table. Returns the smallest arm-arm
-  signed distance found (m)."""
+  only touch the table, furniture and objects, see robot.COLLISION_CLASSES) never overlap by more
+  than ARM_OVERLAP_TOL, and no arm geom (links, hand, fingers) reaches more than `tol` into the table.
+  Returns the smallest arm-arm signed distance found (m)."""
   m = env.mj_model
   pairs = [(a, b) for a in _arm_geoms(m, "right") for b in _arm_geoms(m, "left") if _collide(m, a, b)]
   assert len(pairs) >= 16, "hands, wrists and forearms of the two arms should collide"
   closest, where = _deepest(m, trace, pairs)
   assert closest > -ARM_OVERLAP_TOL, f"the arms overlap by {-closest:.4f} m at {where}"
-  table, where = arm_table_overlap(env, trace, colliding=True)
+  table, where = arm_table_overlap(env, trace)
   assert table > -tol, f"{where[0]} reaches {-table:.4f} m into the table"
   return closest
 
@@ -460,19 +460,6 @@ def test_noop_never_succeeds(fixture, request):
 @pytest.mark.parametrize("fixture", ["buttons", "handover", "handover_easy"])
 def test_random_keyframes_fail_and_stay_physical(fixture, request):
   _random(request.getfixturevalue(fixture), num_steps=RANDOM_STEPS)
-
-
-@pytest.mark.xfail(reason="robot.COLLISION_CLASSES gives the arm links (forearm, wrist) no contact with "
-                          "the table, so random keyframes can sink them into it (shared scene code)",
-                   strict=False)
-@pytest.mark.parametrize("fixture", ["buttons", "handover"])
-def test_random_keyframes_keep_arm_links_out_of_the_table(fixture, request):
-  runner = request.getfixturevalue(fixture)
-  _, trace, _ = _random_episodes(runner, RANDOM_STEPS, 3)
-  trace = trace[:, np.isfinite(trace).all(axis=(0, 2))]
-  deepest, where = arm_table_overlap(runner.env, trace, colliding=False)
-  print(f"\ndeepest link-table overlap {-deepest:.4f} m ({where})")
-  assert deepest > -PENETRATION_TOL, f"{where[0]} reaches {-deepest:.4f} m into the table"
 
 
 # The 32-seeds-per-variation expert bar and whole-budget no-op / random episodes are measured by

@@ -33,8 +33,8 @@ from envs.tasks.bimanual import put_in_fridge as fridge_lib
 from envs.tasks.bimanual import take_out_tray as tray_lib
 from envs.tasks.unimanual._arm_frame import placement_qpos
 from test_tasks_sync import check_states as sync_check_states
-from test_tasks_sync import (BATCH, FLOOR_IMPACT_TOL, _all_states, _hand_set, _info,
-                             _env, _quat_z, _Runner, check_expert_paths, closest_arm_approach)
+from test_tasks_sync import (BATCH, FLOOR_IMPACT_TOL, RANDOM_TABLE_TOL, _all_states, _hand_set,
+                             _info, _env, _quat_z, _Runner, check_expert_paths, closest_arm_approach)
 
 # MJX episodes: their run time outweighs the extra compile time of XLA's optimisations
 # (tests/conftest.py).
@@ -681,10 +681,11 @@ def test_random_rarely_succeeds(runner):
         f"approach of the arms {closest:.4f} m")
   assert success.mean() < 0.05
   assert closest > -ARM_OVERLAP_TOL, f"the arms overlap by {-closest:.4f} m at {where}"
-  # As test_tasks_sync: random keyframes may push forearms / wrists into the table (the arm links have
-  # no contact with it) and launch objects with the unlimited-speed arm swings; not checked here.
+  # As test_tasks_sync: random keyframes may launch objects with the unlimited-speed arm swings (not
+  # checked here) and press an arm into the table's soft contacts (RANDOM_TABLE_TOL).
   try:
-    check_states(env, states, state, arms_in_table=False, objects_calm=False, floor_tol=FLOOR_IMPACT_TOL)
+    check_states(env, states, state, objects_calm=False, floor_tol=FLOOR_IMPACT_TOL,
+                 table_tol=RANDOM_TABLE_TOL)
   except AssertionError as e:
     known = [reason for parts, reason in TASKS[env.name].get("random_known_failures", ())
              if all(part in str(e) for part in parts)]

@@ -61,6 +61,7 @@ PENETRATION_TOL = 0.01     # deepest overlap of two colliding geoms in a keyfram
 # contacts to this bound (2026-12-17, CPU: lift_ball's ball was 13.3 mm in the floor after one).
 FLOOR_IMPACT_TOL = float(np.sqrt(2 * 9.81 * scene_lib.TABLE_HEIGHT)) * scene_lib.SceneConfig().timestep
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
+RANDOM_TABLE_TOL = 0.02    # ... and an arm into the table's (test_tasks_handover's RANDOM_PENETRATION_TOL)
 REACH_TOL = 0.015          # an expert keyframe's TCP ends this close to its target (not blocked)
 
 
@@ -138,11 +139,11 @@ def _arm_pairs(m):
   return pairs
 
 
-def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, objects_calm=True,
-                 floor_tol=PENETRATION_TOL, bodies=None):
+def check_states(env, qpos, final_state, on_table=False, objects_calm=True, floor_tol=PENETRATION_TOL,
+                 bodies=None, table_tol=PENETRATION_TOL):
   """Keyframe states [N, nq]: finite, task bodies above the floor (on or above the table if `on_table`),
-  no two colliding geoms (but arm-arm) overlapping by more than PENETRATION_TOL (contacts with the
-  floor: `floor_tol`), no arm geom in the table (unless `arms_in_table` is False), nothing fast at the
+  no two colliding geoms (but arm-arm and arm-table) overlapping by more than PENETRATION_TOL (contacts
+  with the floor: `floor_tol`), no arm geom deeper than `table_tol` in the table, nothing fast at the
   end (only the arms if not `objects_calm`). `bodies`: the task bodies' names (default TASK_BODIES)."""
   assert np.isfinite(qpos).all(), "NaN/inf in qpos"
   qvel = np.asarray(final_state.data.qvel)
@@ -159,8 +160,8 @@ def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, obj
     d.qpos[:] = q
     mujoco.mj_forward(m, d)
     for c in d.contact[:d.ncon]:
-      if c.geom1 in arms and c.geom2 in arms:
-        continue
+      if (c.geom1 in arms or c.geom1 == table) and (c.geom2 in arms or c.geom2 == table):
+        continue   # arm-arm: closest_arm_approach; arm-table: worst_table below
       if floor in (c.geom1, c.geom2):
         worst_floor = min(worst_floor, c.dist)
       elif c.dist < worst:
@@ -177,8 +178,7 @@ def check_states(env, qpos, final_state, on_table=False, arms_in_table=True, obj
       assert (pos[:, 2] > TABLE).all() and (pos[:, 2] < TABLE + 0.6).all(), f"task body at {pos}"
   assert worst > -PENETRATION_TOL, f"geoms overlap by {-worst:.4f} m at {where}"
   assert worst_floor > -floor_tol, f"a geom is {-worst_floor:.4f} m in the floor"
-  if arms_in_table:
-    assert worst_table > -PENETRATION_TOL, f"an arm reaches {-worst_table:.4f} m into the table"
+  assert worst_table > -table_tol, f"an arm reaches {-worst_table:.4f} m into the table"
   if not objects_calm:
     qvel = qvel[..., env.index.arm_dof_adr.ravel()]
   assert np.abs(qvel).max() < 20.0, f"something moves at {np.abs(qvel).max():.1f} (m|rad)/s"
@@ -480,11 +480,11 @@ def _random(runner, num_steps, seed):
         f"approach of the arms {closest:.4f} m")
   assert success.mean() < 0.05
   assert closest > -ARM_OVERLAP_TOL, f"the arms overlap by {-closest:.4f} m at {where}"
-  # Known, not checked here (2026-12-13, CPU): random keyframes push forearms / wrists into the table
-  # (6.8 cm, lift_ball; the arm links have no contact with the table, see test_tasks_handover's xfail
-  # test_random_keyframes_keep_arm_links_out_of_the_table), and the arms, which the controller swings
-  # with no joint speed limit, launch objects (a free body still at 40-45 (m|rad)/s at the end).
-  check_states(env, states, state, arms_in_table=False, objects_calm=False, floor_tol=FLOOR_IMPACT_TOL)
+  # The arms, which the controller swings with no joint speed limit, launch objects (a free body still
+  # at 40-45 (m|rad)/s at the end, 2026-12-13, CPU): not checked here. Driven into the table with the
+  # full servo force, an arm's soft contacts with it give more than in the expert's keyframes.
+  check_states(env, states, state, objects_calm=False, floor_tol=FLOOR_IMPACT_TOL,
+               table_tol=RANDOM_TABLE_TOL)
 
 
 def test_random_rarely_succeeds(runner):

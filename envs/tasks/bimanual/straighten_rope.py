@@ -6,12 +6,13 @@ constraint). Not a kinematic chain of ball joints: MJX on CPU took 377 ms per st
 ball joints alone (no contacts, batch 4) against 0.33 ms for 11 free capsules (2026-12-17), and 580 vs
 27 ms for the whole scene against bimanual_sweep_to_dustpan's. Its segments collide with the table,
 the floor and the grippers (fingers and hands), not with each other (MJX evaluates every allowed pair
-at every substep; a rope lying on the table does not cross itself) nor with the arm links: a link has no
-contact with the table, so under random keyframes one pressed segments through the table top, where
-they stayed, the connects to the segments above stretched (2026-12-22, CPU, the random-substep test's
-random policy: seed 26, 58 mm from keyframe 21 to the end; seed 21, 60 mm for one keyframe). Known,
-not fixed: a finger can still do that (seed 27: a segment pressed through in keyframe 11, 58 mm
-stretched to the end; the arms' position servos have no force limit).
+at every substep; a rope lying on the table does not cross itself) nor with the arm links. When the
+links had no contact with the table, random keyframes sank an arm into it and pressed segments through
+the table top, where they stayed, the connects to the segments above stretched (2026-12-22, CPU, the
+random-substep test's random policy: seed 26, 58 mm from keyframe 21 to the end; seed 21, 60 mm for
+one keyframe); the links touch the table since 2026-12-24. Known, not fixed: a finger can still press
+a segment through (seed 27: in keyframe 11, 58 mm stretched to the end; the arms' position servos
+have no force limit).
 
 The rope starts crumpled on the table in an S (its heading a sine of amplitude `wave` over one period,
 the S or its mirror image at random): its end segments lie on the line between them, along y,
