@@ -35,6 +35,10 @@ Expert (7 keyframes), with a horizontal approach along the safe's axis, the fing
   5. straight in: the bundle's centre `insert` behind the front face;
   6. straight down until the bundle's bottom is `drop` above the floor, and open.
 
+The bottom shelf's floor and the stand's top lie 4 cm and 6 cm above the table: with 2 and 3 cm,
+the wrist link, since it collides with the table (2026-12-24), dragged on it in the horizontal approach
+and the expert succeeded in 27 of seeds 0-31 (31 of 32 when the link passed through the table).
+
 Measured (MJX on CPU, 2026-12-18, expert, episodes spread over the 3 variations): right arm 22/22
 (seeds 0-21), left arm 6/6 (seeds 0-5), each from keyframe 6 (the release) on; IK position residual
 <= 1 mm in every keyframe; deepest overlap of two geoms 1.4 mm (a finger in the held bundle).
@@ -58,7 +62,8 @@ SHELVES = ("bottom", "middle", "top")
 INNER_HALF_WIDTH = 0.1
 DEPTH = 0.2             # front face to the back wall's inner face
 WALL = 0.006            # half thickness of walls and boards
-PLINTH = 0.02           # the lowest floor's height
+PLINTH = 0.04           # the lowest floor's height (4 cm: the hand's horizontal approach keeps the
+                        # wrist link, a 4.5 cm capsule about the hand's axis, off the table)
 GAP = 0.1               # clear height of one shelf
 WOOD = 'rgba="0.3 0.32 0.35 1"'
 
@@ -86,7 +91,7 @@ class PutInSafe(base.Task):
         "facing": -2.36,               # layout-frame yaw of the front's outward normal (-135 deg)
         "yaw_jitter": 0.2,
         "money_half": (0.035, 0.06, 0.0125),   # across, along (the safe's axis), thickness
-        "stand_half": (0.02, 0.04, 0.015),
+        "stand_half": (0.02, 0.04, 0.03),     # its top 6 cm above the table (see PLINTH)
         "stand_across": (-0.27, -0.23),  # stand centre in the safe frame: along the front (-: the
         "stand_out": (-0.02, 0.02),      # arm's left) and out of it
         "money_yaw": 0.2,
