@@ -7,9 +7,10 @@ Seen from the front camera (at +x, looking back at the table) the right arm is o
 
 A task contributes a worldbody fragment (`TaskAssets.worldbody`) that uses the default classes
 `object` (free or jointed bodies that collide with everything), `furniture` (static/articulated parts
-that collide like the table, except with the arm links: robot.COLLISION_CLASSES) and `visual` (no collision, e.g. target zones), and names the bodies that
-grippers may grasp. The scene adds, for every (arm, graspable body), a weld equality that starts
-inactive; the controller switches it on when a closing gripper holds that body.
+that collide like the table, except with the arm links: robot.COLLISION_CLASSES) and `visual` (no
+collision, e.g. target zones), and names the bodies that grippers may grasp. The scene adds, for
+every (arm, graspable body), a weld equality that starts inactive; the controller switches it on when
+a closing gripper holds that body.
 """
 from __future__ import annotations
 

@@ -7,6 +7,7 @@ import pytest
 import envs
 from envs import cameras, controller, robot
 from envs.tasks import base as task_base
+from test_tasks_handover import _arm_geoms, _collide
 
 B = 2
 
@@ -269,15 +270,6 @@ def test_fk_matches_mujoco(empty_env):
       np.testing.assert_allclose(rot, d.site_xmat[idx.tcp_site[arm]].reshape(3, 3), atol=1e-5)
 
 
-def _collide(m, a, b) -> bool:
-  return bool((m.geom_contype[a] & m.geom_conaffinity[b]) or (m.geom_contype[b] & m.geom_conaffinity[a]))
-
-
-def _colliding_arm_geoms(m, arm):
-  return [g for g in range(m.ngeom) if m.geom(g).name.startswith(f"{arm}_")
-          and (m.geom_contype[g] or m.geom_conaffinity[g])]
-
-
 def test_collision_classes_arms_touch_the_table_each_other_and_objects_not_themselves():
   """Issue 2's contacts (robot.COLLISION_CLASSES): each arm's forearm and wrist links, hand and fingers
   collide with the table; no two geoms of one arm collide; the links and hands of the two arms collide
@@ -287,7 +279,7 @@ def test_collision_classes_arms_touch_the_table_each_other_and_objects_not_thems
     table = m.geom("table").id
     furniture = [g for g in range(m.ngeom) if m.geom(g).name.startswith("fridge_")]
     assert (name == "empty") == (not furniture)
-    arms = {arm: _colliding_arm_geoms(m, arm) for arm in robot.ARMS}
+    arms = {arm: _arm_geoms(m, arm) for arm in robot.ARMS}
     for arm, geoms in arms.items():
       names = sorted(m.geom(g).name for g in geoms)
       want = {f"{arm}_link{j}_geom" for j in (5, 6, 7)} | {f"{arm}_hand_geom"}

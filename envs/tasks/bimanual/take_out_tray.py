@@ -19,9 +19,9 @@ from the front, fingers across the plate, with only its fingertips inside the ov
 The oven's slabs, door and fin collide with objects and grippers like furniture, and also with the
 arms' links (as the table top does; other furniture does not): with links passing through its thin
 walls, random keyframes shoved the tray 2-3 cm deep into them (2026-12-17). The floor slab reaches 3
-cm into the table, so what is pushed into the floor is pushed back up, not through it. The scene runs 8 Newton iterations
-(`scene_defaults`, as lift_tray): with 3, a random keyframe launched the tray to z = 3.3 m (test seed
-3, 2026-12-17).
+cm into the table, so what is pushed into the floor is pushed back up, not through it. The scene runs
+8 Newton iterations (`scene_defaults`, as lift_tray): with 3, a random keyframe launched the tray to
+z = 3.3 m (test seed 3, 2026-12-17).
 
 Placement: the oven's front centre jitters in x, y (`front_x`, `front_y`) and its yaw by +-
 `yaw_jitter`; the tray jitters inside the oven (`tray_back`, `tray_y`, `tray_yaw`, oven frame).
