@@ -22,6 +22,11 @@ import numpy as np
 from envs import robot
 
 TABLE_HEIGHT = 0.75
+# The table top is a slab this thick (m). A body that a random keyframe drives or flings into a thin
+# slab past its mid-plane gets its contact normal flipped and is pushed down, to stay wedged in it
+# (2026-12-25: bimanual_sweep_to_dustpan's dustpan 33 mm deep in the former 5 cm slab); in a slab
+# thicker than any such penetration (tens of mm) every contact pushes up.
+TABLE_THICKNESS = 0.2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +130,8 @@ def scene_xml(task: TaskAssets, config: SceneConfig = SceneConfig()) -> str:
   </asset>
   <worldbody>
     <geom name="floor" type="plane" size="3 3 0.1" material="floor" {c("floor")}/>
-    <geom name="table" type="box" pos="0.2 0 {TABLE_HEIGHT - 0.025}" size="{tx} {ty} 0.025"
+    <geom name="table" type="box" pos="0.2 0 {TABLE_HEIGHT - TABLE_THICKNESS / 2}"
+          size="{tx} {ty} {TABLE_THICKNESS / 2}"
           material="table" {c("table")}/>
     {cam_xml}
     {"".join(arms_body)}

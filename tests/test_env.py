@@ -294,3 +294,24 @@ def test_collision_classes_arms_touch_the_table_each_other_and_objects_not_thems
           assert _collide(m, a, g) != is_link, (m.geom(a).name, m.geom(g).name)
     bodies = lambda arm: [g for g in arms[arm] if "finger" not in m.geom(g).name]
     assert all(_collide(m, a, b) for a in bodies("right") for b in bodies("left"))
+
+
+def test_a_body_deep_in_the_table_top_is_pushed_up():
+  """A body driven or flung 30 mm into the table top (random keyframes do it: 33 mm measured) is pushed
+  back up: the slab (scene.TABLE_THICKNESS) is thick enough that its top face stays the nearest one. In
+  the former 5 cm slab a sphere's centre 30 mm deep was nearer the bottom face, so the contact pushed it
+  down, to stay wedged in the table."""
+  import mujoco
+  from envs import scene
+  m = envs.load("lift_ball", render=False).mj_model
+  d = mujoco.MjData(m)
+  ball = m.body("ball").id
+  adr = m.jnt_qposadr[m.body_jntadr[ball]]
+  d.qpos[adr:adr + 7] = [0.2, 0.0, scene.TABLE_HEIGHT - 0.03, 1.0, 0.0, 0.0, 0.0]
+  mujoco.mj_forward(m, d)
+  table = m.geom("table").id
+  normals = [c.frame[:3] * (1.0 if c.geom1 == table else -1.0) for c in d.contact[:d.ncon]
+             if table in (c.geom1, c.geom2) and m.geom_bodyid[c.geom1 + c.geom2 - table] == ball]
+  assert normals, "the ball does not touch the table"
+  for n in normals:   # the normal from the table towards the ball
+    assert n[2] > 0.99, f"the table pushes the ball along {n}, not up"
