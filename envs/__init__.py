@@ -2,7 +2,8 @@
 
 Public API:
   load(name, **overrides) -> Env; Env.reset(rng[, variation]) -> State; Env.step(state, action) -> State
-  ALL_BIMANUAL_TASKS, ALL_UNIMANUAL_TASKS: registered task names; instructions(name) -> all variations'.
+  ALL_BIMANUAL_TASKS, ALL_UNIMANUAL_TASKS: registered task names; TABLE1_TASKS: the bimanual ones of the
+  paper's Table 1 (all but the optional put_item_in_drawer); instructions(name) -> all variations'.
 Tasks register themselves: every module under envs/tasks/ (and its bimanual/ and unimanual/ folders) is
 imported here, so adding a task is adding one file.
 """
@@ -32,6 +33,7 @@ def _discover() -> None:
 _discover()
 ALL_BIMANUAL_TASKS = tuple(sorted(n for n, t in REGISTRY.items() if t.kind == "bimanual"))
 ALL_UNIMANUAL_TASKS = tuple(sorted(n for n, t in REGISTRY.items() if t.kind == "unimanual"))
+TABLE1_TASKS = tuple(n for n in ALL_BIMANUAL_TASKS if REGISTRY[n].in_table1)
 
 
 def instructions(name: str) -> tuple[str, ...]:

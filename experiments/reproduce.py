@@ -13,7 +13,7 @@ beside the paper's numbers.
   --variant  the config variant of every row (tiny: CPU test sizes and a 4-step schedule, 16 px
              cameras, 2 episodes; small: one GPU; paper: the paper's sizes).
   --rows     comma-separated row ids to run (default all; `--rows list` prints them).
-  --tasks    bimanual tasks (default all registered); --uni-tasks the unimanual pretraining tasks.
+  --tasks    bimanual tasks (default envs.TABLE1_TASKS, the 12); --uni-tasks the unimanual pretraining tasks.
   --demos    demo counts per task (Table 1 default 20,100; Table 2 100; tiny 2).
   --episodes, --batch, --max-steps, --videos, --compile-workers  evaluation settings (experiments.evaluate).
              With --compile-workers > 1, each row's evaluation rollouts compile in a background
@@ -400,7 +400,7 @@ def main(argv=None) -> dict:
         for r in TABLES[args.table]:
             print(f"{r.id:24s} {r.label}")
         return {}
-    tasks = args.tasks.split(",") if args.tasks else list(envs.ALL_BIMANUAL_TASKS)
+    tasks = args.tasks.split(",") if args.tasks else list(envs.TABLE1_TASKS)
     unknown = [t for t in tasks if t not in envs.ALL_BIMANUAL_TASKS]
     if unknown:
         raise ValueError(f"--tasks: unknown bimanual tasks {unknown}; known: {list(envs.ALL_BIMANUAL_TASKS)}")

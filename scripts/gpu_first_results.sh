@@ -9,7 +9,7 @@
 # ROWS (default peract2,peract_anybimanual): PerAct2 (trained from scratch) and PerAct + AnyBimanual
 # (the small unimanual PerAct pretrained on every unimanual task, then transferred), the same STEPS
 # (default 3000) at the small variant's batch 8 for each, then evaluated on 100 episodes per task of
-# TASKS (default lift_ball,push_box,handover_easy; `all` = every bimanual task). Each row is one
+# TASKS (default lift_ball,push_box,handover_easy; `all` = the 12 of Table 1). Each row is one
 # reproduce process; with two rows the processes share the GPU (each under half of its memory). A row
 # compiles its evaluation rollouts while it trains (reproduce with --compile-workers > 1).
 # Every stage resumes (an evaluation after its last finished task), so a call cut short by SECONDS

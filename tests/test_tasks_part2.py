@@ -1,8 +1,9 @@
 """Bimanual tasks of part 2 (issue 9): pick_plate, pick_laptop (pick_plate's expert on a hinged
 laptop), bimanual_sweep_to_dustpan (the unimanual sweep with a dustpan the other arm holds),
 put_in_fridge (a hinged door, then a bottle), take_out_tray (an oven whose shut door the right arm
-opens first, then both arms take the tray out) and straighten_rope (a chain of free capsules tied by
-connect equalities).
+opens first, then both arms take the tray out), straighten_rope (a chain of free capsules tied by
+connect equalities) and the optional put_item_in_drawer (one arm opens the named drawer, the other drops
+an item into it).
 Success conditions on hand-set states, the fixtures at rest, random placement, and scripted-expert /
 no-op / random-keyframe episodes with physical plausibility checks.
 
@@ -31,6 +32,7 @@ from envs import rollout
 from envs import scene as scene_lib
 from envs.tasks.bimanual import put_in_fridge as fridge_lib
 from envs.tasks.bimanual import take_out_tray as tray_lib
+from envs.tasks.unimanual import _chest
 from envs.tasks.unimanual._arm_frame import placement_qpos
 from test_tasks_sync import check_states as sync_check_states
 from test_tasks_sync import (BATCH, FLOOR_IMPACT_TOL, RANDOM_TABLE_TOL, _all_states, _hand_set,
@@ -46,7 +48,7 @@ RESET_BATCH = 16           # initial states: the placement spread needs more see
 assert RESET_BATCH % BATCH == 0
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
 KNOWN_SQUEEZE = "a random keyframe squeezes the tray between a hand and the oven's slabs"
-KNOWN_PRESS = "a random keyframe presses a finger into the oven's slabs"
+KNOWN_PRESS = "a random keyframe presses a finger into a fixture's slabs (the oven's, the chest's)"
 # Since robot.mat_to_quat was fixed (c29f1eb: it mirrored half-turn orientations, so the controller's
 # paths started from a wrong orientation), random keyframes take other paths: with XLA's optimisations
 # off (2026-12-21, this 2-core CPU) seed 3 flings a bimanual_sweep_to_dustpan body 20.7 mm into the
@@ -87,7 +89,15 @@ TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"
                            "random_known_failures": ((("overlap", "oven_", "tray_"), KNOWN_SQUEEZE),
                                                      (("overlap", "finger", "oven_"), KNOWN_PRESS))},
          "straighten_rope": {"bodies": ("rope0", "rope5", "rope10"), "instruction": "straighten the rope",
-                             "expert_holds": (None, None), "free_bodies": ("rope0",)}}
+                             "expert_holds": (None, None), "free_bodies": ("rope0",)},
+         # The optional 13th task; the runner's two episodes take the top and the middle drawer.
+         "put_item_in_drawer": {"bodies": ("item",), "placed": ("item", "chest"), "expert_holds": (None, None),
+                                "instructions": tuple(f"put the item into the {d} drawer"
+                                                      for d in ("top", "middle", "bottom")),
+                                "still_joints": _chest.SLIDES,
+                                # 2026-12-25, CPU: seed 3 presses a right finger 18.9 mm into the carcass.
+                                "random_known_failures": ((("overlap", "finger", "chest_"), KNOWN_PRESS),
+                                                          (("overlap", "finger", "drawer_"), KNOWN_PRESS))}}
 TILT_TASKS = ("pick_plate", "pick_laptop")   # one arm tilts the slab for the other (PickPlate's expert)
 LID_SHUT_TOL = 0.03        # pick_laptop: the lid's hinge angle (rad) in the expert's keyframe states
 FRIDGE_OPEN_ANGLE = 1.2    # put_in_fridge: the expert's door ends at least this open (rad)
@@ -123,13 +133,16 @@ def test_registered_with_reference_instructions():
   for name, spec in TASKS.items():
     assert name in envs.ALL_BIMANUAL_TASKS
     assert envs.REGISTRY[name].kind == "bimanual"
-    assert envs.instructions(name) == (spec["instruction"],)
+    assert envs.instructions(name) == spec.get("instructions", (spec.get("instruction"),))
     assert envs.REGISTRY[name].num_expert_steps <= envs.REGISTRY[name].episode_length
   # The paper's groups name the bimanual tasks (the unimanual sweep_to_dustpan has the short name).
   for group, members in evaluation.GROUPS.items():
     for name in members:
       assert name not in envs.REGISTRY or envs.REGISTRY[name].kind == "bimanual", (group, name)
   assert "bimanual_sweep_to_dustpan" in evaluation.GROUPS["Long"]
+  # Table 1 is the 12 tasks; the optional 13th is registered beside them.
+  assert len(envs.TABLE1_TASKS) == 12 and "put_item_in_drawer" not in envs.TABLE1_TASKS
+  assert set(envs.ALL_BIMANUAL_TASKS) == set(envs.TABLE1_TASKS) | {"put_item_in_drawer"}
 
 
 def test_primitives_only(runner):
@@ -261,6 +274,40 @@ def test_fridge_success_needs_the_bottle_inside_and_both_grippers_empty(runner):
   assert not ok((depth + 0.06, 0.0), z=TABLE + 0.07), "behind the fridge"
   assert not ok((0.08, w + 0.06), z=TABLE + 0.07), "beside the fridge"
   assert not ok((-0.2, 0.2), z=TABLE + 0.07), "where it starts"
+
+
+def test_drawer_success_needs_the_item_released_in_the_named_drawer(runner):
+  env = _env(runner, "put_item_in_drawer")
+  task, bound = env.task, env.task.bound
+  item, slot = bound.free_qpos("item"), bound.slot("item")
+  slides = [bound.joint_qpos(j) for j in _chest.SLIDES]
+  front, yaw = np.array([0.4, 0.01]), np.pi / 2 + np.pi + 0.1     # chest yaw: its front faces -x
+  L = task.config["tray_length"]
+  in_tray = np.array([0.0, 0.5 * L, _chest.TRAY_FLOOR_TOP + task.config["item_half"]])
+
+  def ok(variation, drawer, local=in_tray, held=(-1, -1), opening=None):
+    """Success with the item at `local` in drawer `drawer`'s frame (None: `local` in the world)."""
+    opening = np.full(3, task.config["pull_to"]) if opening is None else opening
+    edits = {**_placed(env, "chest", front, yaw), **dict(zip(slides, opening))}
+    d = _hand_set(env, edits)
+    pos = np.asarray(local)
+    if drawer is not None:
+      body = bound.body(f"drawer_{_chest.DRAWERS[drawer]}")
+      pos = np.asarray(d.xpos[body]) + np.asarray(d.xmat[body]).reshape(3, 3) @ pos
+    d = _hand_set(env, {**edits, item: [*pos, 1.0, 0.0, 0.0, 0.0]})
+    info = {**_info(held), "variation": jnp.int32(variation)}
+    return bool(task.success(d, info))
+
+  for v in range(3):
+    for drawer in range(3):
+      assert ok(v, drawer) == (v == drawer), f"variation {v}: the item in drawer {drawer}"
+    assert not ok(v, v, held=(-1, slot)), "in the named drawer, still held by the left gripper"
+    assert not ok(v, v, held=(slot, -1)), "in the named drawer, held by the right gripper"
+    assert ok(v, v, held=(bound.slot(_chest.HANDLES[v]), -1)), "the right gripper may still hold the handle"
+    assert not ok(v, v, local=in_tray + [0.0, 0.0, _chest.TRAY_WALL_HEIGHT + 0.03]), "above the tray"
+    assert not ok(v, v, local=in_tray + [0.0, L + 0.03, 0.0]), "behind the tray, in the carcass"
+    assert not ok(v, v, local=in_tray + [_chest.TRAY_HALF_WIDTH + 0.03, 0.0, 0.0]), "beside the tray"
+  assert not ok(0, None, local=[-0.08, 0.22, TABLE + task.config["item_half"]]), "where it starts"
 
 
 def test_tray_success_needs_it_out_low_carried_and_both_grippers_empty(runner):
@@ -591,9 +638,10 @@ def test_initial_states_never_succeed_and_are_random(runner):
 
 def test_fixtures_start_turned_differently_and_closed_as_built(runner):
   """put_in_fridge: the fridge's yaw is random, its door shut, the bottle standing; take_out_tray:
-  the oven's yaw is random, its door shut, the tray resting on the oven's floor."""
+  the oven's yaw is random, its door shut, the tray resting on the oven's floor; put_item_in_drawer:
+  the chest's yaw is random, its drawers shut, the item on the table."""
   env = runner.env
-  fixture = {"put_in_fridge": "fridge", "take_out_tray": "oven"}.get(env.name)
+  fixture = {"put_in_fridge": "fridge", "take_out_tray": "oven", "put_item_in_drawer": "chest"}.get(env.name)
   if fixture is None:
     pytest.skip("no turned fixture in this task")
   state, bound = _reset_states(runner), env.task.bound
@@ -603,10 +651,14 @@ def test_fixtures_start_turned_differently_and_closed_as_built(runner):
     z = np.asarray(state.data.xpos[:, bound.body("bottle"), 2])
     np.testing.assert_allclose(z, TABLE - fridge_lib.BOTTLE_BOTTOM, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(state.data.qpos[:, bound.joint_qpos("fridge_hinge")]), 0.0)
-  else:
+  elif env.name == "take_out_tray":
     z = np.asarray(state.data.xpos[:, bound.body("tray"), 2])
     np.testing.assert_allclose(z, env.task.rest_height(), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(state.data.qpos[:, bound.joint_qpos("oven_door_hinge")]), 0.0)
+  else:                                               # every drawer shut, the item on the table
+    z = np.asarray(state.data.xpos[:, bound.body("item"), 2])
+    np.testing.assert_allclose(z, TABLE + env.task.config["item_half"], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(env.task.opening)(state.data)), 0.0)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -650,6 +702,15 @@ def test_expert(runner):
     # It was carried out (lifted off the floor on the way), not dragged or knocked out.
     tray_z = states[:, bound.free_qpos("tray") + 2]
     assert tray_z.max() > env.task.rest_height() + 0.5 * env.task.config["lift"]
+  if env.name == "put_item_in_drawer":                # the named drawer pulled out, the others shut
+    opening = np.asarray(jax.vmap(env.task.opening)(state.data))
+    named = np.asarray(state.info["variation"])
+    for b, v in enumerate(named):
+      assert opening[b, v] > env.task.config["pull_to"] - 0.01, (b, opening[b])
+      assert np.delete(opening[b], v).max() < 0.005, (b, opening[b])
+    placement = list(placement_qpos(bound, "chest"))
+    shove = np.abs(trace["after"][:, :, placement] - trace["before"][:1, :, placement]).max()
+    assert shove < 0.002, f"the chest was shoved by {shove:.4f} (m or rad)"
 
 
 def test_noop_never_succeeds_and_objects_rest(runner):

@@ -69,11 +69,12 @@ REACH_TOL = 0.015          # an expert keyframe's TCP ends this close to its tar
 # One jitted episode runner per task.
 
 def _episodes(env, rng, mode, num_steps):
-  """BATCH episodes of variation 0 (each task has one), like rollout.rollout: episodes that succeeded
+  """BATCH episodes (episode b of variation b mod the task's variations), like rollout.rollout: episodes that succeeded
   stay frozen. Returns the final state and, per keyframe t, the qpos before it [T, B, nq], its action
   [T, B, 2, 9], whether the episode was still running [T, B] and the qpos after it [T, B, nq]."""
   k_reset, k_policy = jax.random.split(rng)
-  state = jax.vmap(env.reset)(jax.random.split(k_reset, BATCH), jnp.zeros(BATCH, jnp.int32))
+  variations = jnp.arange(BATCH, dtype=jnp.int32) % env.task.num_variations
+  state = jax.vmap(env.reset)(jax.random.split(k_reset, BATCH), variations)
   policies = [rollout.expert_policy, rollout.noop_policy, rollout.random_policy]
 
   def policy(s, key):

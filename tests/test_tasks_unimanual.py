@@ -682,9 +682,9 @@ def test_push_buttons_success_needs_the_named_sequence_in_order(envs_by_task):
 def test_put_in_drawer_success_needs_the_item_released_in_the_named_drawer(envs_by_task):
   env = envs_by_task["put_in_drawer"]
   task = env.task
-  from envs.tasks.unimanual import put_in_drawer as mod
+  from envs.tasks.unimanual import _chest
   slot = task.bound.slot("item")
-  local = np.array([0.0, 0.5 * task.config["tray_length"], mod._FLOOR_TOP + task.config["item_half"]])
+  local = np.array([0.0, 0.5 * task.config["tray_length"], _chest.TRAY_FLOOR_TOP + task.config["item_half"]])
   for v in range(3):
     d = _initial(env, v, seed=v)
     assert not _success(env, d, v), "the item starts on the table"

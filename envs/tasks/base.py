@@ -72,6 +72,7 @@ class Task:
   kind: ClassVar[str] = "bimanual"
   episode_length: ClassVar[int] = 25      # keyframe budget of an episode
   num_expert_steps: ClassVar[int] = 0     # keyframes of the scripted expert
+  in_table1: ClassVar[bool] = True        # (bimanual) one of the 12 tasks of the paper's Table 1
   # SceneConfig fields this task needs other than the scene's defaults (e.g. more solver iterations
   # for stiff pushing contacts); `envs.load` applies them unless the caller overrides the same field.
   scene_defaults: ClassVar[dict[str, Any]] = {}

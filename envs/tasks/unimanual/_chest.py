@@ -1,4 +1,4 @@
-"""The chest of three drawers shared by open_drawer and put_in_drawer.
+"""The chest of three drawers shared by open_drawer, put_in_drawer and (bimanual) put_item_in_drawer.
 
 Chest frame: origin at the front face's bottom centre, x across, y into the chest. The carcass is one
 solid box (`chest_carcass`, furniture). Each drawer `drawer_{name}` is a front plate (furniture) on a
@@ -11,6 +11,9 @@ on the front plate's inner face).
 from __future__ import annotations
 
 from typing import Callable
+
+import jax
+import jax.numpy as jnp
 
 from envs.tasks.unimanual import _arm_frame
 
@@ -31,6 +34,13 @@ STANDOFF = 0.035       # handle axis in front of the front plate's outer face
 WOOD = 'rgba="0.55 0.38 0.25 1"'
 FRONT_RGBA = 'rgba="0.72 0.55 0.38 1"'
 METAL = 'rgba="0.75 0.75 0.8 1"'
+
+# An open-topped tray behind a drawer's front plate (put_in_drawer, put_item_in_drawer), drawer frame.
+TRAY_HALF_WIDTH = 0.13
+TRAY_FLOOR_HALF = 0.004
+TRAY_WALL_HALF = 0.004
+TRAY_WALL_HEIGHT = 0.04                 # above the floor's top
+TRAY_FLOOR_TOP = -FRONT_HALF[2] + 2 * TRAY_FLOOR_HALF
 
 
 def slot_centre_z(level: int) -> float:
@@ -68,3 +78,31 @@ def chest_body(table_height: float, max_open: float, damping: float, tray: Calla
             size="{HALF_WIDTH:g} {DEPTH / 2:g} {height / 2:g}" mass="20" {WOOD}/>
       {"".join(drawers)}
     </body>"""
+
+
+def tray_geoms(name: str, length: float) -> str:
+  """MJCF of drawer `name`'s tray `length` deep (floor, two side walls, back wall; all colliding
+  furniture, so an item lies in it), in the drawer frame (the `tray` argument of chest_body)."""
+  tw, wh, wt, fh = TRAY_HALF_WIDTH, TRAY_WALL_HEIGHT, TRAY_WALL_HALF, TRAY_FLOOR_HALF
+  wall_z = TRAY_FLOOR_TOP + wh / 2
+  return f"""
+        <geom name="drawer_{name}_floor" class="furniture" type="box" pos="0 {length / 2:g} {-FRONT_HALF[2] + fh:g}"
+              size="{tw:g} {length / 2:g} {fh:g}" mass="0.1" {WOOD}/>
+        <geom name="drawer_{name}_side_l" class="furniture" type="box" pos="{-tw + wt:g} {length / 2:g} {wall_z:g}"
+              size="{wt:g} {length / 2:g} {wh / 2:g}" mass="0.05" {WOOD}/>
+        <geom name="drawer_{name}_side_r" class="furniture" type="box" pos="{tw - wt:g} {length / 2:g} {wall_z:g}"
+              size="{wt:g} {length / 2:g} {wh / 2:g}" mass="0.05" {WOOD}/>
+        <geom name="drawer_{name}_back" class="furniture" type="box" pos="0 {length - wt:g} {wall_z:g}"
+              size="{tw:g} {wt:g} {wh / 2:g}" mass="0.05" {WOOD}/>"""
+
+
+def in_trays(data, drawer_bodies: jax.Array, pos: jax.Array, length: float) -> jax.Array:
+  """bool [D]: the point `pos` (world xyz) inside each drawer's tray (`tray_geoms` of that `length`):
+  between its walls, between its front plate and back wall, above its floor and below the walls' top,
+  in the frames of the drawer bodies `drawer_bodies` [D]."""
+  rot = data.xmat[drawer_bodies].reshape(-1, 3, 3)
+  local = jnp.einsum("dji,dj->di", rot, pos[None] - data.xpos[drawer_bodies])
+  inside_x = jnp.abs(local[:, 0]) <= TRAY_HALF_WIDTH - 2 * TRAY_WALL_HALF
+  inside_y = (local[:, 1] >= 0.0) & (local[:, 1] <= length - 2 * TRAY_WALL_HALF)
+  inside_z = (local[:, 2] >= TRAY_FLOOR_TOP) & (local[:, 2] <= TRAY_FLOOR_TOP + TRAY_WALL_HEIGHT)
+  return inside_x & inside_y & inside_z

@@ -61,13 +61,6 @@ from envs.tasks.unimanual import _chest
 T = scene_lib.TABLE_HEIGHT
 DRAWERS = _chest.DRAWERS
 
-# Tray (drawer frame: origin at the slot centre on the front plate's inner face, y into the chest).
-_TRAY_HALF_WIDTH = 0.13
-_FLOOR_HALF = 0.004
-_WALL_HALF = 0.004
-_WALL_HEIGHT = 0.04                  # above the floor's top
-_FLOOR_TOP = -_chest.FRONT_HALF[2] + 2 * _FLOOR_HALF
-
 
 @base.register
 class PutInDrawer(base.Task):
@@ -108,31 +101,17 @@ class PutInDrawer(base.Task):
   def assets(self):
     c = self.config
     L = c["tray_length"]
-    if not L + 2 * _WALL_HALF < c["pull_to"] <= c["max_open"]:
-      raise ValueError(f"put_in_drawer: need tray_length + {2 * _WALL_HALF} < pull_to <= max_open (the "
+    if not L + 2 * _chest.TRAY_WALL_HALF < c["pull_to"] <= c["max_open"]:
+      raise ValueError(f"put_in_drawer: need tray_length + {2 * _chest.TRAY_WALL_HALF} < pull_to <= max_open (the "
                        f"open tray must clear the carcass), got {L}, {c['pull_to']}, {c['max_open']}")
     if L >= _chest.DEPTH:
       raise ValueError(f"put_in_drawer: tray_length must be < the chest depth {_chest.DEPTH}, got {L}")
-    if not c["item_half"] <= c["drop_depth"] <= L - 2 * _WALL_HALF - c["item_half"]:
+    if not c["item_half"] <= c["drop_depth"] <= L - 2 * _chest.TRAY_WALL_HALF - c["item_half"]:
       raise ValueError(f"put_in_drawer: drop_depth must put the item inside the tray: item_half <= "
-                       f"drop_depth <= tray_length - {2 * _WALL_HALF} - item_half, got {c['drop_depth']}")
-    tw, wh, wt = _TRAY_HALF_WIDTH, _WALL_HEIGHT, _WALL_HALF
-    fz, wood = _chest.FRONT_HALF[2], _chest.WOOD
-    wall_z = _FLOOR_TOP + wh / 2
-
-    def tray(name):   # colliding floor and walls: the item lies in it
-      return f"""
-        <geom name="drawer_{name}_floor" class="furniture" type="box" pos="0 {L / 2:g} {-fz + _FLOOR_HALF:g}"
-              size="{tw:g} {L / 2:g} {_FLOOR_HALF:g}" mass="0.1" {wood}/>
-        <geom name="drawer_{name}_side_l" class="furniture" type="box" pos="{-tw + wt:g} {L / 2:g} {wall_z:g}"
-              size="{wt:g} {L / 2:g} {wh / 2:g}" mass="0.05" {wood}/>
-        <geom name="drawer_{name}_side_r" class="furniture" type="box" pos="{tw - wt:g} {L / 2:g} {wall_z:g}"
-              size="{wt:g} {L / 2:g} {wh / 2:g}" mass="0.05" {wood}/>
-        <geom name="drawer_{name}_back" class="furniture" type="box" pos="0 {L - wt:g} {wall_z:g}"
-              size="{tw:g} {wt:g} {wh / 2:g}" mass="0.05" {wood}/>"""
-
+                       f"drop_depth <= tray_length - {2 * _chest.TRAY_WALL_HALF} - item_half, got {c['drop_depth']}")
     h = c["item_half"]
-    body = _chest.chest_body(T, c["max_open"], c["drawer_damping"], tray) + f"""
+    body = _chest.chest_body(T, c["max_open"], c["drawer_damping"],
+                             lambda name: _chest.tray_geoms(name, L)) + f"""
     <body name="item" pos="0.2 0.4 {T + h:g}">
       <freejoint/>
       <geom name="item_geom" class="object" type="box" size="{h:g} {h:g} {h:g}" density="500"
@@ -172,14 +151,7 @@ class PutInDrawer(base.Task):
 
   def item_in_drawer(self, data) -> jax.Array:
     """bool [3]: the item's centre inside each drawer's tray (top, middle, bottom)."""
-    L = self.config["tray_length"]
-    pos = data.xpos[self._item]
-    rot = data.xmat[self._drawer].reshape(-1, 3, 3)
-    local = jnp.einsum("dji,dj->di", rot, pos[None] - data.xpos[self._drawer])
-    inside_x = jnp.abs(local[:, 0]) <= _TRAY_HALF_WIDTH - 2 * _WALL_HALF
-    inside_y = (local[:, 1] >= 0.0) & (local[:, 1] <= L - 2 * _WALL_HALF)
-    inside_z = (local[:, 2] >= _FLOOR_TOP) & (local[:, 2] <= _FLOOR_TOP + _WALL_HEIGHT)
-    return inside_x & inside_y & inside_z
+    return _chest.in_trays(data, self._drawer, data.xpos[self._item], self.config["tray_length"])
 
   def success(self, data, info):
     return self.item_in_drawer(data)[info["variation"]] & jnp.all(info["held"] != self._item_slot)
@@ -212,7 +184,7 @@ class PutInDrawer(base.Task):
     drawer = data.xpos[self._drawer[v]]
     drawer_rot = data.xmat[self._drawer[v]].reshape(3, 3)
     drop = drawer + drawer_rot @ jnp.array(
-        [0.0, c["drop_depth"], _FLOOR_TOP + c["item_half"] + c["drop"]])
+        [0.0, c["drop_depth"], _chest.TRAY_FLOOR_TOP + c["item_half"] + c["drop"]])
     hand_yaw = jnp.arctan2(tcp_rot[1, 0], tcp_rot[0, 0])
     want = _arm_frame.closest_equivalent_yaw(jnp.arctan2(out[1], out[0]), natural)
     rot = _arm_frame.rotz(_arm_frame.wrap(want - hand_yaw))
