@@ -14,7 +14,7 @@ Placement: the chest's front centre jitters in x, y (`front_x`, `front_y`) and i
 
 Variations (3): which drawer: 0 top, 1 middle, 2 bottom.
 
-Success: the item's centre inside the named drawer's tray (unimanual/_chest.in_trays) and no gripper
+Success (unimanual/put_in_drawer's): the item's centre inside the named drawer's tray and no gripper
 holds it. In another drawer, on the table, or still held over the tray fails.
 
 Expert keyframes (computed from the current state):
@@ -46,6 +46,7 @@ from envs import scene as scene_lib
 from envs.tasks import base
 from envs.tasks.unimanual import _arm_frame
 from envs.tasks.unimanual import _chest
+from envs.tasks.unimanual import put_in_drawer
 
 T = scene_lib.TABLE_HEIGHT
 DRAWERS = _chest.DRAWERS
@@ -55,7 +56,9 @@ LEFT_NATURAL_YAW = _arm_frame.NATURAL_YAW - np.pi
 
 
 @base.register
-class PutItemInDrawer(base.Task):
+class PutItemInDrawer(put_in_drawer.PutInDrawer):
+  """put_in_drawer's chest, item, scene and success (its `assets`, `bind`, `success`); its own layout
+  (the chest facing the arms' base line), instructions (PerAct2's) and two-arm expert."""
   name = "put_item_in_drawer"
   kind = "bimanual"
   num_expert_steps = 7
@@ -89,38 +92,9 @@ class PutItemInDrawer(base.Task):
   def instructions(self):
     return tuple(f"put the item into the {d} drawer" for d in DRAWERS)
 
-  # ---------------------------------------------------------------------------------------------
-  def assets(self):
-    c = self.config
-    L = c["tray_length"]
-    wall = 2 * _chest.TRAY_WALL_HALF
-    if not L + wall < c["pull_to"] <= c["max_open"]:
-      raise ValueError(f"put_item_in_drawer: need tray_length + {wall} < pull_to <= max_open (the open "
-                       f"tray must clear the carcass), got {L}, {c['pull_to']}, {c['max_open']}")
-    if not c["item_half"] <= c["drop_depth"] <= L - wall - c["item_half"]:
-      raise ValueError(f"put_item_in_drawer: drop_depth must put the item inside the tray: item_half <= "
-                       f"drop_depth <= tray_length - {wall} - item_half, got {c['drop_depth']}")
-    h = c["item_half"]
-    body = _chest.chest_body(T, c["max_open"], c["drawer_damping"],
-                             lambda name: _chest.tray_geoms(name, L)) + f"""
-    <body name="item" pos="-0.08 0.22 {T + h:g}">
-      <freejoint/>
-      <geom name="item_geom" class="object" type="box" size="{h:g} {h:g} {h:g}" density="500"
-            rgba="0.9 0.75 0.2 1"/>
-    </body>"""
-    return scene_lib.TaskAssets(worldbody=body, graspable=("item",) + _chest.HANDLES)
-
   def bind(self, bound):
     super().bind(bound)
-    self._placement = _arm_frame.placement_qpos(bound, "chest")
-    self._slide_adr = jnp.array([bound.joint_qpos(j) for j in _chest.SLIDES])
-    self._drawer = jnp.array([bound.body(f"drawer_{n}") for n in DRAWERS])
-    self._handle = jnp.array([bound.body(b) for b in _chest.HANDLES])
-    self._chest = bound.body("chest")
-    self._item = bound.body("item")
-    self._item_qpos = bound.free_qpos("item")
-    self._item_slot = bound.slot("item")
-    self._tcp = jnp.asarray(bound.index.tcp_site)
+    self._tcps = jnp.asarray(bound.index.tcp_site)   # both arms' (put_in_drawer's `_tcp`: the acting one)
 
   # ---------------------------------------------------------------------------------------------
   def initialize(self, rng, qpos, variation):
@@ -134,23 +108,12 @@ class PutItemInDrawer(base.Task):
     qpos = qpos.at[self._item_qpos:self._item_qpos + 7].set(jnp.concatenate([item, item_quat]))
     return qpos, {}
 
-  def opening(self, data) -> jax.Array:
-    """How far each drawer (top, middle, bottom) is out [3] (m)."""
-    return data.qpos[self._slide_adr]
-
-  def item_in_drawer(self, data) -> jax.Array:
-    """bool [3]: the item's centre inside each drawer's tray (top, middle, bottom)."""
-    return _chest.in_trays(data, self._drawer, data.xpos[self._item], self.config["tray_length"])
-
-  def success(self, data, info):
-    return self.item_in_drawer(data)[info["variation"]] & jnp.all(info["held"] != self._item_slot)
-
   # ---------------------------------------------------------------------------------------------
   def expert_action(self, data, info, k):
     c = self.config
     v = info["variation"]
-    tcp = data.site_xpos[self._tcp]
-    tcp_rot = data.site_xmat[self._tcp].reshape(2, 3, 3)
+    tcp = data.site_xpos[self._tcps]
+    tcp_rot = data.site_xmat[self._tcps].reshape(2, 3, 3)
     tcp_quat = jax.vmap(robot.mat_to_quat)(tcp_rot)
     out = -data.xmat[self._chest].reshape(3, 3)[:, 1]    # the chest's outward normal (horizontal)
 

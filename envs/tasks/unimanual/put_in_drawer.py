@@ -102,12 +102,12 @@ class PutInDrawer(base.Task):
     c = self.config
     L = c["tray_length"]
     if not L + 2 * _chest.TRAY_WALL_HALF < c["pull_to"] <= c["max_open"]:
-      raise ValueError(f"put_in_drawer: need tray_length + {2 * _chest.TRAY_WALL_HALF} < pull_to <= max_open (the "
+      raise ValueError(f"{self.name}: need tray_length + {2 * _chest.TRAY_WALL_HALF} < pull_to <= max_open (the "
                        f"open tray must clear the carcass), got {L}, {c['pull_to']}, {c['max_open']}")
     if L >= _chest.DEPTH:
-      raise ValueError(f"put_in_drawer: tray_length must be < the chest depth {_chest.DEPTH}, got {L}")
+      raise ValueError(f"{self.name}: tray_length must be < the chest depth {_chest.DEPTH}, got {L}")
     if not c["item_half"] <= c["drop_depth"] <= L - 2 * _chest.TRAY_WALL_HALF - c["item_half"]:
-      raise ValueError(f"put_in_drawer: drop_depth must put the item inside the tray: item_half <= "
+      raise ValueError(f"{self.name}: drop_depth must put the item inside the tray: item_half <= "
                        f"drop_depth <= tray_length - {2 * _chest.TRAY_WALL_HALF} - item_half, got {c['drop_depth']}")
     h = c["item_half"]
     body = _chest.chest_body(T, c["max_open"], c["drawer_damping"],
