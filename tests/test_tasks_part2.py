@@ -48,7 +48,6 @@ RESET_BATCH = 16           # initial states: the placement spread needs more see
 assert RESET_BATCH % BATCH == 0
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
 KNOWN_SQUEEZE = "a random keyframe squeezes the tray between a hand and the oven's slabs"
-KNOWN_PRESS = "a random keyframe presses a finger into a fixture's slabs (the oven's, the chest's)"
 # Since robot.mat_to_quat was fixed (c29f1eb: it mirrored half-turn orientations, so the controller's
 # paths started from a wrong orientation), random keyframes take other paths: with XLA's optimisations
 # off (2026-12-21, this 2-core CPU) seed 3 flings a bimanual_sweep_to_dustpan body 20.7 mm into the
@@ -82,22 +81,19 @@ TASKS = {"pick_plate": {"bodies": ("plate",), "instruction": "pick up the plate"
          # seed 3, 2026-12-17, CPU); with the door shut and the oven 4 cm wider (2026-12-18, CPU) seed
          # 3's random keyframes instead press a right finger into the oven's back-top corner (17.5 mm
          # into the back wall, 13.8 mm into the top slab, keyframe 3 of episode 1, the door knocked
-         # open) and overlap nothing else by more than 5 mm.
+         # open) and overlap nothing else by more than 5 mm: an arm in a fixture, bounded like an arm in
+         # the table (check_states' table_tol, RANDOM_TABLE_TOL under random keyframes).
          "take_out_tray": {"bodies": ("tray",), "placed": ("tray", "oven"),
                            "instruction": "take tray out of oven", "expert_holds": (None, None),
                            "still_joints": ("oven_door_hinge",),
-                           "random_known_failures": ((("overlap", "oven_", "tray_"), KNOWN_SQUEEZE),
-                                                     (("overlap", "finger", "oven_"), KNOWN_PRESS))},
+                           "random_known_failures": ((("overlap", "oven_", "tray_"), KNOWN_SQUEEZE),)},
          "straighten_rope": {"bodies": ("rope0", "rope5", "rope10"), "instruction": "straighten the rope",
                              "expert_holds": (None, None), "free_bodies": ("rope0",)},
          # The optional 13th task; the runner's two episodes take the top and the middle drawer.
          "put_item_in_drawer": {"bodies": ("item",), "placed": ("item", "chest"), "expert_holds": (None, None),
                                 "instructions": tuple(f"put the item into the {d} drawer"
                                                       for d in ("top", "middle", "bottom")),
-                                "still_joints": _chest.SLIDES,
-                                # 2026-12-25, CPU: seed 3 presses a right finger 18.9 mm into the carcass.
-                                "random_known_failures": ((("overlap", "finger", "chest_"), KNOWN_PRESS),
-                                                          (("overlap", "finger", "drawer_"), KNOWN_PRESS))}}
+                                "still_joints": _chest.SLIDES}}
 TILT_TASKS = ("pick_plate", "pick_laptop")   # one arm tilts the slab for the other (PickPlate's expert)
 LID_SHUT_TOL = 0.03        # pick_laptop: the lid's hinge angle (rad) in the expert's keyframe states
 FRIDGE_OPEN_ANGLE = 1.2    # put_in_fridge: the expert's door ends at least this open (rad)

@@ -61,7 +61,8 @@ PENETRATION_TOL = 0.01     # deepest overlap of two colliding geoms in a keyfram
 # contacts to this bound (2026-12-17, CPU: lift_ball's ball was 13.3 mm in the floor after one).
 FLOOR_IMPACT_TOL = float(np.sqrt(2 * 9.81 * scene_lib.TABLE_HEIGHT)) * scene_lib.SceneConfig().timestep
 ARM_OVERLAP_TOL = 0.03     # random keyframes may drive the stiff arms into each other's soft contacts
-RANDOM_TABLE_TOL = 0.02    # ... and an arm into the table's (test_tasks_handover's RANDOM_PENETRATION_TOL)
+RANDOM_TABLE_TOL = 0.02    # ... and an arm into the table's or a fixture's (test_tasks_handover's
+                           # RANDOM_PENETRATION_TOL)
 REACH_TOL = 0.015          # an expert keyframe's TCP ends this close to its target (not blocked)
 
 
@@ -143,9 +144,11 @@ def _arm_pairs(m):
 def check_states(env, qpos, final_state, on_table=False, objects_calm=True, floor_tol=PENETRATION_TOL,
                  bodies=None, table_tol=PENETRATION_TOL):
   """Keyframe states [N, nq]: finite, task bodies above the floor (on or above the table if `on_table`),
-  no two colliding geoms (but arm-arm and arm-table) overlapping by more than PENETRATION_TOL (contacts
-  with the floor: `floor_tol`), no arm geom deeper than `table_tol` in the table, nothing fast at the
-  end (only the arms if not `objects_calm`). `bodies`: the task bodies' names (default TASK_BODIES)."""
+  no two colliding geoms (but arm-arm, arm-table and arm-fixture) overlapping by more than
+  PENETRATION_TOL (contacts with the floor: `floor_tol`), no arm geom deeper than `table_tol` in the
+  table or in a fixture (the geoms that collide like the table, robot.TABLE: slabs on damped placement
+  joints, into which a stiff position-servoed arm presses as into the table), nothing fast at the end
+  (only the arms if not `objects_calm`). `bodies`: the task bodies' names (default TASK_BODIES)."""
   assert np.isfinite(qpos).all(), "NaN/inf in qpos"
   qvel = np.asarray(final_state.data.qvel)
   assert np.isfinite(qvel).all(), "NaN/inf in qvel"
@@ -156,13 +159,19 @@ def check_states(env, qpos, final_state, on_table=False, objects_calm=True, floo
   bodies = [m.body(n).id for n in (TASK_BODIES[env.name] if bodies is None else bodies)]
   fromto = np.zeros(6)
   floor = m.geom("floor").id
+  fixtures = {g for g in range(m.ngeom) if m.geom_contype[g] & robot.TABLE and g != table}
   worst, where, worst_table, worst_floor = 0.0, None, 0.0, 0.0
+  worst_fixture, where_fixture = 0.0, None
   for q in qpos:
     d.qpos[:] = q
     mujoco.mj_forward(m, d)
     for c in d.contact[:d.ncon]:
       if (c.geom1 in arms or c.geom1 == table) and (c.geom2 in arms or c.geom2 == table):
         continue   # arm-arm: closest_arm_approach; arm-table: worst_table below
+      if {c.geom1, c.geom2} & arms and {c.geom1, c.geom2} & fixtures:
+        if c.dist < worst_fixture:
+          worst_fixture, where_fixture = c.dist, (m.geom(c.geom1).name, m.geom(c.geom2).name)
+        continue
       if floor in (c.geom1, c.geom2):
         worst_floor = min(worst_floor, c.dist)
       elif c.dist < worst:
@@ -180,6 +189,7 @@ def check_states(env, qpos, final_state, on_table=False, objects_calm=True, floo
   assert worst > -PENETRATION_TOL, f"geoms overlap by {-worst:.4f} m at {where}"
   assert worst_floor > -floor_tol, f"a geom is {-worst_floor:.4f} m in the floor"
   assert worst_table > -table_tol, f"an arm reaches {-worst_table:.4f} m into the table"
+  assert worst_fixture > -table_tol, f"an arm presses {-worst_fixture:.4f} m into a fixture at {where_fixture}"
   if not objects_calm:
     qvel = qvel[..., env.index.arm_dof_adr.ravel()]
   assert np.abs(qvel).max() < 20.0, f"something moves at {np.abs(qvel).max():.1f} (m|rad)/s"
