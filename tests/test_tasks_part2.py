@@ -281,10 +281,10 @@ def test_drawer_success_needs_the_item_released_in_the_named_drawer(runner):
   L = task.config["tray_length"]
   in_tray = np.array([0.0, 0.5 * L, _chest.TRAY_FLOOR_TOP + task.config["item_half"]])
 
-  def ok(variation, drawer, local=in_tray, held=(-1, -1), opening=None):
-    """Success with the item at `local` in drawer `drawer`'s frame (None: `local` in the world)."""
-    opening = np.full(3, task.config["pull_to"]) if opening is None else opening
-    edits = {**_placed(env, "chest", front, yaw), **dict(zip(slides, opening))}
+  def ok(variation, drawer, local=in_tray, held=(-1, -1)):
+    """Success with every drawer pulled out and the item at `local` in drawer `drawer`'s frame (None:
+    `local` in the world)."""
+    edits = {**_placed(env, "chest", front, yaw), **{adr: task.config["pull_to"] for adr in slides}}
     d = _hand_set(env, edits)
     pos = np.asarray(local)
     if drawer is not None:
@@ -660,6 +660,13 @@ def test_fixtures_start_turned_differently_and_closed_as_built(runner):
 # -------------------------------------------------------------------------------------------------
 # Episodes.
 
+def _assert_not_shoved(bound, trace, fixture):
+  """The expert's keyframes moved fixture `fixture` on its placement joints by < 2 mm (or mrad)."""
+  placement = list(placement_qpos(bound, fixture))
+  shove = np.abs(trace["after"][:, :, placement] - trace["before"][:1, :, placement]).max()
+  assert shove < 0.002, f"the {fixture} was shoved by {shove:.4f} (m or rad)"
+
+
 def test_expert(runner):
   env = runner.env
   state, trace, success = runner(EXPERT, seed=0, num_steps=env.task.num_expert_steps)
@@ -692,9 +699,7 @@ def test_expert(runner):
     opened = trace["after"][OVEN_OPEN_AFTER:][trace["running"][OVEN_OPEN_AFTER:]][:, door_adr]
     assert opened.size and (np.abs(opened - env.task.config["door_range"]) < OVEN_DOOR_TOL).all(), (
         f"door angles after the opening keyframes: {opened}")
-    placement = list(placement_qpos(bound, "oven"))
-    shove = np.abs(trace["after"][:, :, placement] - trace["before"][:1, :, placement]).max()
-    assert shove < 0.002, f"the oven was shoved by {shove:.4f} (m or rad)"
+    _assert_not_shoved(bound, trace, "oven")
     # It was carried out (lifted off the floor on the way), not dragged or knocked out.
     tray_z = states[:, bound.free_qpos("tray") + 2]
     assert tray_z.max() > env.task.rest_height() + 0.5 * env.task.config["lift"]
@@ -704,9 +709,7 @@ def test_expert(runner):
     for b, v in enumerate(named):
       assert opening[b, v] > env.task.config["pull_to"] - 0.01, (b, opening[b])
       assert np.delete(opening[b], v).max() < 0.005, (b, opening[b])
-    placement = list(placement_qpos(bound, "chest"))
-    shove = np.abs(trace["after"][:, :, placement] - trace["before"][:1, :, placement]).max()
-    assert shove < 0.002, f"the chest was shoved by {shove:.4f} (m or rad)"
+    _assert_not_shoved(bound, trace, "chest")
 
 
 def test_noop_never_succeeds_and_objects_rest(runner):
