@@ -391,8 +391,9 @@ class Renderer:
       ol = tuple(o_local[sel, i][None] for i in range(3))
       sl = tuple(size[sel, i][None] for i in range(3))
       t = jnp.where(visible[sel][None], _DIST_FNS[int(gtype)](sl, ol, dl), jnp.inf)
-      # Reduce each type's [R, Gt] distances right where they are computed (one fused loop per type),
-      # then combine the per-type [R] minima: no [R, G] array of every geom's distance is written.
+      # Reduce each type's [R, Gt] distances to their nearest hit, then combine the per-type [R]
+      # minima, so no concatenated [R, G] array of every geom's distance is built (whether this saves
+      # time on a GPU is not yet measured).
       t, g = _min_with_id(t, jnp.broadcast_to(jnp.asarray(ids[sel], jnp.int32), t.shape))
       best, gid = (t, g) if best is None else _pick_nearer((best, gid), (t, g))
     return best, jnp.where(jnp.isinf(best), -1, gid)
