@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import time
 
 import jax
@@ -28,13 +29,19 @@ from experiments import generate_demos
 
 
 def compile_task(task: str, batch_size: int, image_size: int):
-  """The task's env and its batched expert rollout, compiled for `batch_size` episodes."""
+  """(env, its batched expert rollout compiled for `batch_size` episodes, {lower_s, xla_compile_s}).
+
+  lower_s is tracing and lowering to StableHLO (Python, holding the GIL); xla_compile_s is XLA's
+  compile of the lowered module (autotuning included on a GPU).
+  """
   env = envs.load(task, camera={"height": image_size, "width": image_size})
   seeds = list(range(batch_size))
-  run = demos.make_expert_rollout(env).lower(
-      demos.episode_keys(seeds), jnp.asarray(demos.balanced_variations(seeds, env.num_variations))
-  ).compile()
-  return env, run
+  t0 = time.perf_counter()
+  lowered = demos.make_expert_rollout(env).lower(
+      demos.episode_keys(seeds), jnp.asarray(demos.balanced_variations(seeds, env.num_variations)))
+  t1 = time.perf_counter()
+  run = lowered.compile()
+  return env, run, {"lower_s": t1 - t0, "xla_compile_s": time.perf_counter() - t1}
 
 
 def time_task(env, run, episodes: int, batch_size: int) -> dict:
@@ -79,14 +86,16 @@ def main(argv=None) -> list[dict]:
       {t: functools.partial(compile_task, t, batch_size, args.image_size) for t in tasks},
       args.compile_workers)
   print(f"compiled {len(tasks)} tasks in {time.perf_counter() - t0:.0f} s\n")
-  print("| task | demos/min | physics substeps/s | seconds | compile s | expert success |")
+  print("| task | demos/min | physics substeps/s | seconds | compile s (lower + XLA) | expert success |")
   print("|---|---:|---:|---:|---:|---:|")
   rows = []
-  for task, ((env, run), compile_s) in compiled.items():
-    r = {"task": task, "compile_s": compile_s, **time_task(env, run, args.episodes, batch_size)}
+  for task, ((env, run, compile_split), compile_s) in compiled.items():
+    r = {"task": task, "compile_s": compile_s, **compile_split,
+         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+         **time_task(env, run, args.episodes, batch_size)}
     rows.append(r)
     print(f"| {task} | {r['demos_per_min']:,.0f} | {r['substeps_per_s']:,.0f} | {r['seconds']:.1f} | "
-          f"{r['compile_s']:.0f} | "
+          f"{r['compile_s']:.0f} ({r['lower_s']:.0f} + {r['xla_compile_s']:.0f}) | "
           f"{r['succeeded']}/{r['episodes']} |", flush=True)
     if args.json:
       fileio.atomic_write_text(args.json, json.dumps(rows, indent=1))

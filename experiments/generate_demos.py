@@ -8,11 +8,19 @@ number of variations) until `--episodes` successful demos exist; failed expert e
 and counted. The expert's success rate per task is printed and stored in the manifest. Already
 written episodes (same seed) are kept, so an interrupted run resumes where it stopped (the stored
 success rate then counts the seeds of all runs).
+
+`--workers N` runs the tasks in N separate processes at once, each compiling and generating its own
+tasks (a task's compile takes minutes on a GPU host, its 100 demos seconds). Processes, not threads:
+tracing an MJX rollout is Python holding the GIL, so threads would trace one task at a time. On one
+GPU the processes share its memory: each gets XLA_PYTHON_CLIENT_MEM_FRACTION = 0.9 / N unless that is
+set.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import time
 
 import jax.numpy as jnp
@@ -90,6 +98,27 @@ def generate_task(task: str, episodes: int, out: str, image_size: int, batch_siz
   return info
 
 
+def run_workers(tasks: list[str], task_args: list[str], workers: int) -> None:
+  """Runs `python -m experiments.generate_demos TASK_ARGS --tasks T` for every task, `workers` at a
+  time; raises SystemExit naming the tasks whose process failed (after all have run)."""
+  env = dict(os.environ, TQDM_DISABLE="1")
+  env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / min(workers, len(tasks)):.3f}")
+  pending, running, failed = list(tasks), {}, []
+  while pending or running:
+    while pending and len(running) < workers:
+      task = pending.pop(0)
+      running[task] = subprocess.Popen(
+          [sys.executable, "-m", "experiments.generate_demos", *task_args, "--tasks", task], env=env)
+    for task, proc in list(running.items()):
+      if proc.poll() is not None:
+        del running[task]
+        if proc.returncode != 0:
+          failed.append(f"{task} (exit {proc.returncode})")
+    time.sleep(0.2)
+  if failed:
+    raise SystemExit(f"generate_demos: the processes of these tasks failed: {', '.join(failed)}")
+
+
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
@@ -100,10 +129,20 @@ def main(argv=None) -> None:
   parser.add_argument("--image-size", type=int, default=128)
   parser.add_argument("--batch-size", type=int, default=32)
   parser.add_argument("--seed-offset", type=int, default=0)
+  parser.add_argument("--workers", type=int, default=1,
+                      help="tasks generated at once, each in its own process (see the module docstring)")
   args = parser.parse_args(argv)
-  if args.episodes < 1 or args.batch_size < 1 or args.image_size < 1:
-    raise SystemExit("--episodes, --batch-size and --image-size must be >= 1")
-  for task in parse_tasks(args.tasks, args.kind):
+  if min(args.episodes, args.batch_size, args.image_size, args.workers) < 1:
+    raise SystemExit("--episodes, --batch-size, --image-size and --workers must be >= 1")
+  tasks = parse_tasks(args.tasks, args.kind)
+  if args.workers > 1 and len(tasks) > 1:
+    start = time.time()
+    run_workers(tasks, ["--kind", args.kind, "--episodes", str(args.episodes), "--out", args.out,
+                        "--image-size", str(args.image_size), "--batch-size", str(args.batch_size),
+                        "--seed-offset", str(args.seed_offset)], args.workers)
+    print(f"{len(tasks)} tasks in {time.time() - start:.0f} s ({args.workers} processes at once)")
+    return
+  for task in tasks:
     info = generate_task(task, args.episodes, args.out, args.image_size, args.batch_size,
                          args.seed_offset)
     print(f"{task}: {info['episodes']} demos ({info['keyframes']} keyframes, "

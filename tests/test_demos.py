@@ -171,3 +171,24 @@ def test_resuming_a_complete_dataset_keeps_the_expert_success_rate(tiny_demo_roo
                                       batch_size=TINY_DEMO_EPISODES)
   assert demos.read_manifest(str(tmp_path / task))["expert_success_rate"] == before
   assert info["tried"] == before["tried"] and info["expert_success"] == before["rate"]
+
+
+def test_generate_demos_workers_run_each_task_in_its_own_process(tiny_demo_root, tmp_path, capsys):
+  """--workers runs one process per task (here: complete datasets, so no seed is tried) and reports
+  the tasks whose process failed by name."""
+  import shutil
+  from experiments import generate_demos
+  from conftest import TINY_DEMO_EPISODES, TINY_DEMO_IMAGE
+  tasks = ["press_buttons", "handover_easy"]
+  for task in tasks:
+    shutil.copytree(os.path.join(tiny_demo_root, task), tmp_path / task)
+  before = {t: demos.read_manifest(str(tmp_path / t)) for t in tasks}
+  common = ["--tasks", ",".join(tasks), "--episodes", str(TINY_DEMO_EPISODES), "--out", str(tmp_path),
+            "--batch-size", str(TINY_DEMO_EPISODES), "--workers", "2"]
+  generate_demos.main(common + ["--image-size", str(TINY_DEMO_IMAGE)])
+  assert "2 tasks in" in capsys.readouterr().out
+  assert {t: demos.read_manifest(str(tmp_path / t)) for t in tasks} == before
+  # Another image size than the stored demos': each child refuses, and the parent names both tasks.
+  with pytest.raises(SystemExit, match=r"press_buttons \(exit 1\), handover_easy \(exit 1\)|"
+                                       r"handover_easy \(exit 1\), press_buttons \(exit 1\)"):
+    generate_demos.main(common + ["--image-size", str(2 * TINY_DEMO_IMAGE)])
