@@ -383,19 +383,19 @@ class Renderer:
     o_local = _matvec(jnp.swapaxes(mat, -1, -2), rel)  # [G, 3]
     size = m.geom_size[ids]
     dw = [dirs[:, j:j + 1] for j in range(3)]  # [R, 1] each
-    best, gid = None, None
+    ts = []
     for gtype in np.unique(self.geom_types):  # static loop over types present, geoms grouped by type
       sel = np.nonzero(self.geom_types == gtype)[0]
       mt = mat[sel]
       dl = tuple(sum(dw[j] * mt[None, :, j, i] for j in range(3)) for i in range(3))  # [R, Gt] each
       ol = tuple(o_local[sel, i][None] for i in range(3))
       sl = tuple(size[sel, i][None] for i in range(3))
-      t = jnp.where(visible[sel][None], _DIST_FNS[int(gtype)](sl, ol, dl), jnp.inf)
-      # Reduce each type's [R, Gt] distances to their nearest hit, then combine the per-type [R]
-      # minima, so no concatenated [R, G] array of every geom's distance is built (whether this saves
-      # time on a GPU is not yet measured).
-      t, g = _min_with_id(t, jnp.broadcast_to(jnp.asarray(ids[sel], jnp.int32), t.shape))
-      best, gid = (t, g) if best is None else _pick_nearer((best, gid), (t, g))
+      t = _DIST_FNS[int(gtype)](sl, ol, dl)
+      ts.append(jnp.where(visible[sel][None], t, jnp.inf))
+    order = np.concatenate([np.nonzero(self.geom_types == g)[0] for g in np.unique(self.geom_types)])
+    t = jnp.concatenate(ts, axis=-1) if len(ts) > 1 else ts[0]  # [R, G] in `order`
+    gid = jnp.broadcast_to(jnp.asarray(ids[order], jnp.int32), t.shape)
+    best, gid = _min_with_id(t, gid)
     return best, jnp.where(jnp.isinf(best), -1, gid)
 
 
@@ -403,14 +403,11 @@ def _min_with_id(t: jax.Array, ids: jax.Array) -> tuple[jax.Array, jax.Array]:
   """(min, id at the min) over the last axis in one variadic reduction, so the distances feeding it are
   computed once (a separate min and argmin can make XLA evaluate the whole intersection math twice).
   Ties go to the smaller id."""
+  def pick(a, b):
+    take_a = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))
+    return jnp.where(take_a, a[0], b[0]), jnp.where(take_a, a[1], b[1])
   return jax.lax.reduce((t, ids), (jnp.array(jnp.inf, t.dtype), jnp.array(np.iinfo(np.int32).max, ids.dtype)),
-                        _pick_nearer, (t.ndim - 1,))
-
-
-def _pick_nearer(a, b):
-  """The nearer of two (distance, id) hits; ties go to the smaller id."""
-  take_a = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))
-  return jnp.where(take_a, a[0], b[0]), jnp.where(take_a, a[1], b[1])
+                        pick, (t.ndim - 1,))
 
 
 def make_renderer(mj_model: mujoco.MjModel, config: CameraConfig = CameraConfig()) -> Renderer:
