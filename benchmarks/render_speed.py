@@ -1,6 +1,6 @@
 """Camera rendering and voxelisation throughput (env-frames/s), on GPU or with a CPU fallback.
 
-    python -m benchmarks.render_speed [--scene real|test] [--batch 1,4,16] [--height 128 --width 128]
+    python -m benchmarks.render_speed [--scene real|test|TASK] [--batch 1,4,16] [--height 128 --width 128]
         [--voxel-size 100] [--backend fast|mjx] [--repeats 5]
 
 For each batch size B it times, after a compile call, best of ``--repeats``:
@@ -11,8 +11,10 @@ and prints a Markdown table of env-frames/s (one env-frame = all six cameras of 
 
 ``--scene real`` uses ``envs.scene.build`` (the task-free scene: table, two arms, six cameras) when that
 module is available and falls back to ``--scene test``: a stand-in with a floor, a table, two arms of
-capsules and boxes on slide joints (wrist cameras on the hands) and a few objects. To time another
-scene, call ``run(mj_model, ...)`` with any MjModel that has the six named cameras.
+capsules and boxes on slide joints (wrist cameras on the hands) and a few objects. ``--scene TASK``
+(a registered task name, e.g. ``empty``: the task-free scene plus three free cubes) times that task's
+scene at its default pose. To time another scene, call ``run(mj_model, ...)`` with any MjModel that
+has the six named cameras.
 """
 from __future__ import annotations
 
@@ -122,7 +124,7 @@ def run(mj_model: mujoco.MjModel, batch_sizes=(1, 4, 16), height: int = 128, wid
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--scene", default="real", choices=("real", "test"))
+  parser.add_argument("--scene", default="real", help="real, test, or a registered task name")
   parser.add_argument("--batch", default="1,4,16", help="comma-separated batch sizes")
   parser.add_argument("--height", type=int, default=128)
   parser.add_argument("--width", type=int, default=128)
@@ -131,10 +133,18 @@ def main(argv=None) -> None:
   parser.add_argument("--repeats", type=int, default=5)
   args = parser.parse_args(argv)
 
-  mj_model = real_scene() if args.scene == "real" else None
-  scene_name = "real (envs.scene)" if mj_model is not None else "test (stand-in)"
-  if mj_model is None:
-    mj_model = test_scene()
+  if args.scene in ("real", "test"):
+    mj_model = real_scene() if args.scene == "real" else None
+    scene_name = "real (envs.scene)" if mj_model is not None else "test (stand-in)"
+    if mj_model is None:
+      mj_model = test_scene()
+  else:
+    import envs  # pylint: disable=import-outside-toplevel
+    if args.scene not in envs.REGISTRY:
+      parser.error(f"--scene: {args.scene!r} is neither real, test nor a registered task; "
+                   f"tasks: {sorted(envs.REGISTRY)}")
+    mj_model = envs.load(args.scene, render=False).mj_model
+    scene_name = f"task {args.scene}"
   batches = tuple(int(b) for b in args.batch.split(","))
   rows = run(mj_model, batches, args.height, args.width, args.voxel_size, args.backend, args.repeats)
   dev = jax.devices()[0]
