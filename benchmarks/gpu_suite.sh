@@ -18,6 +18,10 @@
 #                persistent compilation cache warm; AnyBimanual-paper on TASKS' first task (128 px,
 #                batch 50), after the small one (compiled beside it, it ran out of GPU memory).
 #       success: task_success, every task, 32 seeds per variation and policy.
+#       render:  render_speed at 64 and 256 envs (128 px, V = 100), the task-free scene and the `empty`
+#                task's (issue 2's target scene: three cubes more), alternating, three times each.
+#       eval_paper: eval_speed of AnyBimanual-`paper` alone on TASKS' first task (lift_ball for all):
+#                one batch of 50 episodes x 25 keyframes at 128 px after compile (issue 8's `paper` row).
 # TASKS (sim and success; default all) is a suite name or comma-separated task names: compiling all 30
 # tasks takes most of a call, so these stages are run a part at a time.
 # SECONDS bounds the whole stage (default 540): each benchmark gets what is left, and every benchmark
@@ -68,11 +72,24 @@ case $stage in
     run eval_speed_small "${small[@]}" --json "$out/eval_speed_small.json"
     run eval_speed_paper "${paper[@]}" --json "$out/eval_speed_paper.json"
     run eval_speed_small_warm "${small[@]}" --json "$out/eval_speed_small_warm.json" ;;
+  render)
+    for i in 1 2 3; do
+      for scene in real empty; do
+        run "render_speed_${scene}_$i" benchmarks.render_speed --scene "$scene" --batch 64,256 --height 128 \
+          --width 128 --voxel-size 100 --repeats 7
+      done
+    done ;;
+  eval_paper)
+    paper_task=${tasks%%,*}; [ "$paper_task" = all ] && paper_task=lift_ball
+    run eval_speed_paper benchmarks.eval_speed --config experiments/configs/anybimanual.py:paper \
+      --tasks "$paper_task" --batch 50 --episodes 50 --image-size 128 --max-steps 25 --repeats 1 \
+      --json "$out/eval_speed_paper.json" ;;
   success)
     # Every finished batch is saved under progress/ (one file per task), packed into one archive at
     # the end since a call returns at most 8 files.
     run task_success benchmarks.task_success --tasks "$tasks" --seeds 32 --batch-size 512 \
       --compile-workers 12 --json "$out/task_success.json" --progress-dir "$out/progress"
     tar -czf "$out/progress.tgz" -C "$out" progress && rm -rf "$out/progress" ;;
-  *) echo "unknown stage $stage (train, train_official, train_fp32, train_b16, sim, eval, success)"; exit 2 ;;
+  *) echo "unknown stage $stage (train, train_official, train_fp32, train_b16, sim, eval, success, render,"
+     echo "eval_paper)"; exit 2 ;;
 esac
