@@ -7,8 +7,8 @@
 
 Steps: (1) for every task whose directory under --data holds fewer than --demos demos, generate the
 missing ones with the scripted expert (experiments.generate_demos.generate_task: --image-size square
-cameras, --gen-batch-size episodes per compiled batch; an existing dataset with another camera setup
-is an error); (2) train the config's kind, which must be 'peract' (the single-arm PerAct, arm
+cameras, --gen-batch-size episodes per compiled batch, --demo-workers tasks at once in their own
+processes; an existing dataset with another camera setup is an error); (2) train the config's kind, which must be 'peract' (the single-arm PerAct, arm
 `config.arm`), on those tasks with experiments.train's pipeline; the run directory --out
 (config.json, checkpoints/, metrics.jsonl) is what `--init-from` loads.
 
@@ -44,10 +44,12 @@ def parse_args(argv=None):
     parser.add_argument("--gen-batch-size", type=int, default=32,
                         help="episodes per compiled batch when generating demos")
     parser.add_argument("--seed-offset", type=int, default=0, help="first expert seed of generated demos")
+    parser.add_argument("--demo-workers", type=int, default=1,
+                        help="tasks whose demos are generated at once, each in its own process")
     args, rest = parser.parse_known_args(argv)
     overrides = train_cli.split_overrides(parser, rest)
-    if args.demos < 1 or args.image_size < 1 or args.gen_batch_size < 1:
-        parser.error("--demos, --image-size and --gen-batch-size must be >= 1")
+    if min(args.demos, args.image_size, args.gen_batch_size, args.demo_workers) < 1:
+        parser.error("--demos, --image-size, --gen-batch-size and --demo-workers must be >= 1")
     return args, overrides
 
 
@@ -70,16 +72,30 @@ def demos_on_disk(data_dir: str, task: str) -> int:
 
 
 def ensure_demos(tasks, data_dir: str, num_demos: int, image_size: int, batch_size: int,
-                 seed_offset: int = 0, log=print) -> dict:
-    """Generates the missing demos of each task (generate_demos.generate_task); -> {task: info} of
-    the tasks it generated for."""
-    generated = {}
+                 seed_offset: int = 0, log=print, workers: int = 1) -> dict:
+    """Generates the missing demos of each task (generate_demos.generate_task; with `workers` > 1,
+    that many tasks at once in their own processes, generate_demos.run_workers); -> {task: info} of
+    the tasks it generated for (with workers: {'episodes': count on disk})."""
+    generated, missing = {}, []
     for task in tasks:
         have = demos_on_disk(data_dir, task)
         if have >= num_demos:
             log(f"{task}: {have} demos in {data_dir}")
-            continue
-        log(f"{task}: {have} of {num_demos} demos in {data_dir}; generating the rest")
+        else:
+            log(f"{task}: {have} of {num_demos} demos in {data_dir}; generating the rest")
+            missing.append(task)
+    if workers > 1 and len(missing) > 1:
+        generate_demos.run_workers(missing, [
+            "--episodes", str(num_demos), "--out", data_dir, "--image-size", str(image_size),
+            "--batch-size", str(min(batch_size, num_demos)), "--seed-offset", str(seed_offset)], workers)
+        for task in missing:
+            have = demos_on_disk(data_dir, task)
+            if have < num_demos:
+                raise RuntimeError(f"{task}: the expert produced only {have} of {num_demos} demos (its "
+                                   f"success rate is in {data_dir}/{task}/manifest.json)")
+            generated[task] = {"episodes": have}
+        return generated
+    for task in missing:
         info = generate_demos.generate_task(task, num_demos, data_dir, image_size,
                                             batch_size=min(batch_size, num_demos),
                                             seed_offset=seed_offset)
@@ -100,7 +116,8 @@ def main(argv=None):
     if not any(o.split("=", 1)[0].removeprefix("config.") == "data.max_episodes" for o in overrides):
         config = config.replace(data=dataclasses.replace(config.data, max_episodes=args.demos))
     tasks = resolve_tasks(args.tasks)
-    ensure_demos(tasks, args.data, args.demos, args.image_size, args.gen_batch_size, args.seed_offset)
+    ensure_demos(tasks, args.data, args.demos, args.image_size, args.gen_batch_size, args.seed_offset,
+                 workers=args.demo_workers)
     args.tasks = ",".join(tasks)
     return train_cli.run(config, args)
 

@@ -19,6 +19,8 @@ beside the paper's numbers.
              With --compile-workers > 1, each row's evaluation rollouts compile in a background
              thread (that many tasks at a time) while the row trains, from when its update has
              compiled (their tracing holds the GIL: beside it, loading and tracing starve).
+  --demo-batch, --demo-workers  demo generation: expert episodes per compiled batch, and tasks
+             generated at once, each in its own process (experiments.generate_demos --workers).
   --set KEY=VALUE  overrides for every training run (repeatable), e.g. train.num_steps=2000.
   --dry-run  print the plan (rows, runs, what is done) and exit.
   --table-only  write the table from the evaluations already under --out (each run's latest step
@@ -152,11 +154,12 @@ def plan(table: int, variant: str, demos, rows_filter, extra: dict, out: str) ->
 # ---------------------------------------------------------------------------------------------------
 # Stages
 # ---------------------------------------------------------------------------------------------------
-def stage_demos(out_dir: str, tasks, episodes: int, image_size: int, kind: str, batch: int) -> None:
+def stage_demos(out_dir: str, tasks, episodes: int, image_size: int, kind: str, batch: int,
+                workers: int = 1) -> None:
     from experiments import generate_demos
     generate_demos.main(["--tasks", ",".join(tasks), "--kind", kind, "--episodes", str(episodes),
                          "--out", out_dir, "--image-size", str(image_size),
-                         "--batch-size", str(min(batch, episodes))])
+                         "--batch-size", str(min(batch, episodes)), "--workers", str(workers)])
 
 
 def stage_pretrain(args, variant: str, extra: dict) -> str:
@@ -170,6 +173,7 @@ def stage_pretrain(args, variant: str, extra: dict) -> str:
                 "--data", os.path.join(args.out, "demos_uni"), "--tasks", args.uni_tasks or "all",
                 "--demos", str(args.uni_demos), "--image-size", str(args.image_size),
                 "--gen-batch-size", str(min(args.demo_batch, args.uni_demos)),
+                "--demo-workers", str(args.demo_workers),
                 "--lang", os.path.join(args.out, "lang"), "--out", run]
         pretrain_unimanual.main(argv + [f"--config.{k}={v}" for k, v in extra.items()])
     return run
@@ -374,6 +378,8 @@ def parse_args(argv=None):
     p.add_argument("--compile-workers", type=int, default=1, help="evaluation: tasks compiled at once")
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--demo-batch", type=int, default=32, help="expert episodes per generation batch")
+    p.add_argument("--demo-workers", type=int, default=1,
+                   help="tasks whose demos are generated at once, each in its own process")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--dry-run", action="store_true")
     p.add_argument("--table-only", action="store_true")
@@ -391,6 +397,8 @@ def parse_args(argv=None):
         args.demos = d["demos"] or TABLE_DEMOS[args.table]
     if not args.demos or min(args.demos) < 1:
         p.error("--demos must be >= 1")
+    if args.demo_workers < 1:
+        p.error("--demo-workers must be >= 1")
     return args
 
 
@@ -434,7 +442,7 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     if todo:
         stage_demos(data, tasks, max(e["demos"] for e in todo), args.image_size, "bimanual",
-                    args.demo_batch)
+                    args.demo_batch, args.demo_workers)
     # Each row's evaluation rollouts compile in a thread while the row trains (once its update has
     # compiled): compiling them takes minutes per round of tasks, as long as a short training run.
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)

@@ -150,6 +150,23 @@ def test_reproduce_plan_and_skips(tmp_path, capsys, monkeypatch):
     reproduce.plan(1, "tiny", (2,), ["nope"], {}, str(tmp_path))
 
 
+def test_reproduce_demo_workers_reach_both_demo_generators(tmp_path, monkeypatch):
+  """--demo-workers goes to generate_demos (bimanual demos) and to pretrain_unimanual (its demos)."""
+  from experiments import generate_demos
+  from experiments import pretrain_unimanual
+  seen = {}
+  monkeypatch.setattr(generate_demos, "main", lambda argv: seen.setdefault("bimanual", argv))
+  monkeypatch.setattr(pretrain_unimanual, "main", lambda argv: seen.setdefault("pretrain", argv))
+  args = reproduce.parse_args(["--table", "1", "--variant", "tiny", "--out", str(tmp_path),
+                               "--demo-workers", "3"])
+  reproduce.stage_demos(str(tmp_path / "demos"), [TASK], 2, 16, "bimanual", 8, args.demo_workers)
+  reproduce.stage_pretrain(args, "tiny", {})
+  for argv, flag in ((seen["bimanual"], "--workers"), (seen["pretrain"], "--demo-workers")):
+    assert argv[argv.index(flag) + 1] == "3"
+  with pytest.raises(SystemExit):
+    reproduce.parse_args(["--table", "1", "--out", str(tmp_path), "--demo-workers", "0"])
+
+
 def test_reproduce_compiles_ahead_only_the_tasks_left_to_evaluate(tmp_path, monkeypatch):
   """A row whose evaluation was cut short (tasks saved under eval/step_N/tasks/) compiles ahead only
   the tasks it did not finish, and nothing when it finished them all."""

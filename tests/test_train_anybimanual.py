@@ -125,6 +125,31 @@ def test_pretrain_generates_missing_demos_and_trains(uni_run, tiny_demo_root):
                                            log=lambda _: None) == {}
 
 
+def test_ensure_demos_with_workers_hands_the_missing_tasks_to_processes(tmp_path, tiny_demo_root,
+                                                                         monkeypatch):
+    """workers > 1: the missing tasks go to generate_demos.run_workers in one call with the generation
+    settings, and a task still short of demos afterwards is an error naming it (run_workers itself is
+    tested in test_demos.py)."""
+    first, second = conftest.TINY_DEMO_TASKS
+    calls = []
+
+    def fake_run_workers(tasks, task_args, workers):   # writes only the first task's demos
+        calls.append((list(tasks), list(task_args), workers))
+        shutil.copytree(os.path.join(tiny_demo_root, first), tmp_path / first)
+
+    monkeypatch.setattr(generate_demos, "run_workers", fake_run_workers)
+    with pytest.raises(RuntimeError, match=f"{second}: the expert produced only 0 of 4 demos"):
+        pretrain_unimanual.ensure_demos([first, second], str(tmp_path), 4, 16, 8, seed_offset=3,
+                                        log=lambda _: None, workers=2)
+    assert calls == [([first, second], ["--episodes", "4", "--out", str(tmp_path), "--image-size",
+                                        "16", "--batch-size", "4", "--seed-offset", "3"], 2)]
+    shutil.copytree(os.path.join(tiny_demo_root, second), tmp_path / second)
+    calls.clear()
+    assert pretrain_unimanual.ensure_demos([first, second], str(tmp_path), 4, 16, 8,
+                                           log=lambda _: None, workers=2) == {}
+    assert calls == []
+
+
 def test_pretrain_rejects_other_kinds_and_unknown_tasks(tmp_path):
     with pytest.raises(ValueError, match="kind 'anybimanual'; unimanual pretraining trains kind 'peract'"):
         pretrain_unimanual.main(["--config", AB_CONFIG + ":tiny", "--out", str(tmp_path / "o")])
