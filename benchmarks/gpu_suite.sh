@@ -22,6 +22,9 @@
 #                task's (issue 2's target scene: three cubes more), alternating, three times each.
 #       eval_paper: eval_speed of AnyBimanual-`paper` alone on TASKS' first task (lift_ball for all):
 #                one batch of 50 episodes x 25 keyframes at 128 px after compile (issue 8's `paper` row).
+#       scaling: train_speed data-parallel over 1, 2, 4, 8 GPUs (as many as the host has), PerAct2- and
+#                AnyBimanual-`paper`, batch 4 per GPU in bf16 (issue 11), then one GPU at the largest
+#                global batch, whose final loss the largest mesh's must match. NVLink multicast off.
 # TASKS (sim and success; default all) is a suite name or comma-separated task names: compiling all 30
 # tasks takes most of a call, so these stages are run a part at a time.
 # SECONDS bounds the whole stage (default 540): each benchmark gets what is left, and every benchmark
@@ -84,6 +87,14 @@ case $stage in
     run eval_speed_paper benchmarks.eval_speed --config experiments/configs/anybimanual.py:paper \
       --tasks "$paper_task" --batch 50 --episodes 50 --image-size 128 --max-steps 25 --repeats 1 \
       --json "$out/eval_speed_paper.json" ;;
+  scaling)
+    export NCCL_NVLS_ENABLE=0
+    gpus=$(nvidia-smi -L | wc -l); counts=1; top=1
+    for n in 2 4 8; do [ "$n" -le "$gpus" ] && counts="$counts,$n" && top=$n; done
+    run scaling benchmarks.train_speed --kind peract2,anybimanual --variant paper --batch 4 \
+      --precision bfloat16 --devices "$counts" --out "$out/scaling.json"
+    run scaling_one_gpu benchmarks.train_speed --kind peract2,anybimanual --variant paper \
+      --batch $((4 * top)) --precision bfloat16 --devices 1 --out "$out/scaling_one_gpu.json" ;;
   success)
     # Every finished batch is saved under progress/ (one file per task), packed into one archive at
     # the end since a call returns at most 8 files.
@@ -91,5 +102,5 @@ case $stage in
       --compile-workers 12 --json "$out/task_success.json" --progress-dir "$out/progress"
     tar -czf "$out/progress.tgz" -C "$out" progress && rm -rf "$out/progress" ;;
   *) echo "unknown stage $stage (train, train_official, train_fp32, train_b16, sim, eval, success, render,"
-     echo "eval_paper)"; exit 2 ;;
+     echo "eval_paper, scaling)"; exit 2 ;;
 esac

@@ -21,11 +21,22 @@ their timed steps one at a time in the order given, the others waiting idle. On 
 kernels than a compile alone would: a same-run pair, not a replacement for the one-by-one figures.
 Reported per configuration: the median step time over `--steps` timed steps after `--warmup` steps
 (one update per jitted call, each call waited for), samples/s, peak device memory, the FLOPs of one
-step from XLA's cost analysis of the compiled update (`compiled.cost_analysis()['flops']`), the
-achieved FLOP/s and, on GPUs, its fraction of `--peak-tflops` (H100 SXM dense bf16 ~ 800 TFLOP/s as
-measured here; DESIGN.md). The data are synthetic demo samples with the real layout (6 cameras of
-`--image` pixels, uint8 rgb, float16 depth): the cost of a step does not depend on the pixel values.
+step from XLA's cost analysis of the compiled update (`compiled.cost_analysis()['flops']`: one
+device's program, times the devices), the achieved FLOP/s and, on GPUs, its fraction of the devices'
+`--peak-tflops` (H100 SXM dense bf16 ~ 800 TFLOP/s as measured here; DESIGN.md). The data are
+synthetic demo samples with the real layout (6 cameras of `--image` pixels, uint8 rgb, float16
+depth): the cost of a step does not depend on the pixel values.
 Targets (issue 5): <= 0.1 s per step at batch 4 in bf16 and <= 20 GB (PerAct2 paper config, H100).
+
+Data-parallel scaling (issue 11): `--devices 1,2,4,8` times every configuration on the first N local
+devices (`train.num_devices`: the batch sharded over a 1-D mesh, the state replicated), with `--batch`
+then the batch per device (global batch = batch x N), and prints a second table: samples/s, scaling
+efficiency (samples/s over N x the samples/s on the fewest devices timed) and device 0's peak memory.
+On a CPU, `XLA_FLAGS=--xla_force_host_platform_device_count=N` fakes the devices (a correctness run:
+fake devices share the host's cores, so their "scaling" is not a speed-up).
+
+    python -m benchmarks.train_speed --kind peract2,anybimanual --variant paper --batch 4 \
+        --precision bfloat16 --devices 1,2
 """
 from __future__ import annotations
 
@@ -85,8 +96,9 @@ def _flops(compiled) -> float:
 
 
 def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, warmup: int,
-            image: int, samples: int, before_timing=None) -> dict:
-    """Compiles and times one configuration in this process -> a result dict. `before_timing`:
+            image: int, samples: int, before_timing=None, num_devices: int = 0) -> dict:
+    """Compiles and times one configuration in this process -> a result dict. `batch` is the global
+    batch; `num_devices` the devices of the data-parallel mesh (0: the config's). `before_timing`:
     called between the compile and the first step (e.g. to wait for the device to be free)."""
     import jax
     from anybimanual_jax.training import data as data_lib
@@ -95,7 +107,8 @@ def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, war
 
     config = common.apply_overrides(common.load_config(f"{CONFIG_DIR}/{kind}.py:{variant}"), [
         f"train.batch_size={batch}", f"model.dtype={precision}", "train.updates_per_call=1",
-        f"train.num_steps={steps + warmup}", f"train.checkpoint_every={steps + warmup}"])
+        f"train.num_steps={steps + warmup}", f"train.checkpoint_every={steps + warmup}"]
+        + ([f"train.num_devices={num_devices}"] if num_devices else []))
     skills = train_lib.skill_texts(config)
     cache = _fake_cache(config.model.lang_dim, config.model.lang_len,
                         ("benchmark instruction",) + tuple(skills or ()))
@@ -109,7 +122,7 @@ def run_one(kind: str, variant: str, batch: int, precision: str, steps: int, war
     t0 = time.perf_counter()
     compiled = fn.lower(state, buffer).compile()
     compile_s = time.perf_counter() - t0
-    flops = _flops(compiled)
+    flops = _flops(compiled) * mesh.size    # the cost analysis is of one device's (SPMD) program
     compiled_at = time.time()
     if before_timing is not None:
         before_timing()
@@ -147,10 +160,11 @@ def _worker(args) -> None:
     try:
         result = run_one(args.kind, args.variant, int(args.batch), args.precision, args.steps,
                          args.warmup, args.image, args.samples,
-                         _wait_for_turn if args.wait else None)
+                         _wait_for_turn if args.wait else None, args.worker_devices)
     except Exception as e:  # report OOM and friends as a result, not a crash of the sweep
         result = dict(kind=args.kind, variant=args.variant, batch=int(args.batch),
-                      precision=args.precision, error=f"{type(e).__name__}: {str(e)[:500]}")
+                      precision=args.precision, devices=args.worker_devices or None,
+                      error=f"{type(e).__name__}: {str(e)[:500]}")
     print("RESULT " + json.dumps(result), flush=True)
 
 
@@ -164,11 +178,35 @@ def _table(results, peak_tflops: float) -> str:
                          f"failed: {r['error'][:80]} | | | | | | |")
             continue
         peak = "n/a" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 1e9:.2f}"
-        frac = f"{100 * r['achieved_flops'] / (peak_tflops * 1e12):.1f}%" if r["platform"] == "gpu" else "n/a"
+        peak_flops = peak_tflops * 1e12 * r.get("devices", 1)
+        frac = f"{100 * r['achieved_flops'] / peak_flops:.1f}%" if r["platform"] == "gpu" else "n/a"
         lines.append(f"| {r['kind']} | {r['variant']} | {r['batch']} | {r['precision']} | "
                      f"{r['step_s']:.4f} | {r['samples_per_s']:.1f} | {peak} | "
                      f"{r['flops_per_step'] / 1e9:.4g} | {r['achieved_flops'] / 1e12:.4g} | {frac} | "
                      f"{r['compile_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def _scaling_table(results) -> str:
+    """Samples/s and scaling efficiency per configuration over its device counts (issue 11)."""
+    lines = ["| kind | variant | precision | batch / device | devices | global batch | samples/s | "
+             "scaling efficiency | peak mem, device 0 (GB) | final loss |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    ok = [r for r in results if "error" not in r]
+    for r in results:
+        if "error" in r:
+            lines.append(f"| {r['kind']} | {r['variant']} | {r['precision']} | | {r.get('devices')} | "
+                         f"{r['batch']} | failed: {r['error'][:80]} | | | |")
+            continue
+        per_device = r["batch"] // r["devices"]
+        same = [o for o in ok if (o["kind"], o["variant"], o["precision"], o["batch"] // o["devices"])
+                == (r["kind"], r["variant"], r["precision"], per_device)]
+        base = min(same, key=lambda o: o["devices"])
+        eff = r["samples_per_s"] / (r["devices"] / base["devices"] * base["samples_per_s"])
+        peak = "n/a" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 1e9:.2f}"
+        lines.append(f"| {r['kind']} | {r['variant']} | {r['precision']} | {per_device} | {r['devices']} | "
+                     f"{r['batch']} | {r['samples_per_s']:.1f} | {100 * eff:.0f}% | {peak} | "
+                     f"{r['final_loss']:.4g} |")
     return "\n".join(lines)
 
 
@@ -180,7 +218,11 @@ def main(argv=None) -> None:
                         "or one for all (default: paper on GPU, tiny elsewhere)")
     parser.add_argument("--compile-together", action="store_true",
                         help="compile every configuration at once, then time them one at a time")
-    parser.add_argument("--batch", default="4,16", help="comma-separated global batch sizes")
+    parser.add_argument("--batch", default="4,16", help="comma-separated global batch sizes (per "
+                        "device with --devices)")
+    parser.add_argument("--devices", default=None, help="comma-separated device counts for data-"
+                        "parallel scaling runs (default: the config's train.num_devices, all devices)")
+    parser.add_argument("--worker-devices", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--precision", default="float32,bfloat16", help="comma-separated model.dtype values")
     parser.add_argument("--steps", type=int, default=20, help="timed steps (median reported)")
     parser.add_argument("--warmup", type=int, default=3, help="untimed steps after compiling")
@@ -194,6 +236,12 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.steps < 1 or args.warmup < 0:
         parser.error("--steps must be >= 1 and --warmup >= 0")
+    try:
+        device_counts = [int(n) for n in args.devices.split(",")] if args.devices else [0]
+    except ValueError:
+        parser.error(f"--devices: comma-separated device counts, got {args.devices!r}")
+    if args.devices and min(device_counts) < 1:
+        parser.error(f"--devices: counts must be >= 1, got {args.devices!r}")
 
     if args.table:
         with open(args.table) as f:
@@ -209,8 +257,11 @@ def main(argv=None) -> None:
         args.image = 16 if all(v == "tiny" for v in variants) else 128
     if args.worker:
         return _worker(args)
-    configs = [(k, v, int(b), p) for k, v in zip(kinds, variants)
-               for b in args.batch.split(",") for p in args.precision.split(",")]
+    if args.devices and max(device_counts) > jax.device_count():
+        parser.error(f"--devices {args.devices}: only {jax.device_count()} devices exist")
+    # (kind, variant, global batch, precision, devices; 0 = the config's)
+    configs = [(k, v, int(b) * max(n, 1), p, n) for k, v in zip(kinds, variants)
+               for b in args.batch.split(",") for p in args.precision.split(",") for n in device_counts]
     print(f"{args.kind}/{args.variant} on {jax.devices()[0].device_kind} x {jax.device_count()} "
           f"({jax.default_backend()}), images 6 x {args.image}^2, {args.steps} timed steps"
           + (", compiled together" if args.compile_together else ""))
@@ -225,22 +276,25 @@ def main(argv=None) -> None:
     runs = _run_together if args.compile_together else _run_one_by_one
     runs(configs, args, record)
     print(_table(results, args.peak_tflops))
+    if args.devices:
+        print("\n" + _scaling_table(results))
 
 
 def _worker_command(config, args) -> list:
-    kind, variant, batch, precision = config
+    kind, variant, batch, precision, devices = config
     return [sys.executable, "-m", "benchmarks.train_speed", "--worker", "--kind", kind,
             "--variant", variant, "--batch", str(batch), "--precision", precision,
+            "--worker-devices", str(devices),
             "--steps", str(args.steps), "--warmup", str(args.warmup), "--image", str(args.image),
             "--samples", str(args.samples)]
 
 
 def _parse_result(config, stdout: str, returncode, stderr: str) -> dict:
     """The worker's RESULT line, or an error record with the last line of its stderr."""
-    kind, variant, batch, precision = config
+    kind, variant, batch, precision, devices = config
     found = [l for l in stdout.splitlines() if l.startswith("RESULT ")]
     return json.loads(found[-1][7:]) if found else dict(
-        kind=kind, variant=variant, batch=batch, precision=precision,
+        kind=kind, variant=variant, batch=batch, precision=precision, devices=devices or None,
         error=f"worker exited {returncode}: {stderr.strip().splitlines()[-1:]}")
 
 
