@@ -100,21 +100,26 @@ def generate_task(task: str, episodes: int, out: str, image_size: int, batch_siz
 
 def run_workers(tasks: list[str], task_args: list[str], workers: int) -> None:
   """Runs `python -m experiments.generate_demos TASK_ARGS --tasks T` for every task, `workers` at a
-  time; raises SystemExit naming the tasks whose process failed (after all have run)."""
+  time; raises SystemExit naming the tasks whose process failed (after all have run). Interrupted,
+  it terminates the running processes."""
   env = dict(os.environ, TQDM_DISABLE="1")
   env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / min(workers, len(tasks)):.3f}")
   pending, running, failed = list(tasks), {}, []
-  while pending or running:
-    while pending and len(running) < workers:
-      task = pending.pop(0)
-      running[task] = subprocess.Popen(
-          [sys.executable, "-m", "experiments.generate_demos", *task_args, "--tasks", task], env=env)
-    for task, proc in list(running.items()):
-      if proc.poll() is not None:
-        del running[task]
-        if proc.returncode != 0:
-          failed.append(f"{task} (exit {proc.returncode})")
-    time.sleep(0.2)
+  try:
+    while pending or running:
+      while pending and len(running) < workers:
+        task = pending.pop(0)
+        running[task] = subprocess.Popen(
+            [sys.executable, "-m", "experiments.generate_demos", *task_args, "--tasks", task], env=env)
+      for task, proc in list(running.items()):
+        if proc.poll() is not None:
+          del running[task]
+          if proc.returncode != 0:
+            failed.append(f"{task} (exit {proc.returncode})")
+      time.sleep(0.2)
+  finally:   # interrupted (Ctrl-C): stop the children; their episodes are written atomically
+    for proc in running.values():
+      proc.terminate()
   if failed:
     raise SystemExit(f"generate_demos: the processes of these tasks failed: {', '.join(failed)}")
 
